@@ -1,0 +1,3 @@
+from fracture_reduction.cli import main
+
+raise SystemExit(main())

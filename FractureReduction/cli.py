@@ -1,0 +1,159 @@
+"""The ``fracture-reduction`` command: a thin layer that parses arguments and calls Logic.
+
+Every subcommand is a function ``run_<name>(args) -> int``; bad input raises
+:class:`~fracture_reduction.logic.errors.InputError`, printed as one line with exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from fracture_reduction import __version__
+from fracture_reduction.logic.errors import InputError
+
+PROG = "fracture-reduction"
+
+
+class StageNotBuilt(Exception):
+    """A subcommand whose stage is not in this version yet."""
+
+
+def _not_built(stage: str, issue: int):
+    def run(args) -> int:
+        raise StageNotBuilt(f"the {stage} stage is not built in this version yet (tracked in issue {issue})")
+    return run
+
+
+# Subcommands: name -> (help, function adding arguments, runner). Stages land here one by one.
+def _add_common_output(parser, what="output"):
+    parser.add_argument("--out", required=True, help=f"{what} path")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing output")
+
+
+def _setup_segment(parser):
+    parser.add_argument("ct", help="CT image (NIfTI, NRRD, MetaImage or a DICOM folder)")
+    parser.add_argument("seeds", help="seed points: .mrk.json (labels = fragment labels) or CSV label,x,y,z")
+    parser.add_argument("--method", choices=["cmf", "region-grow"], default="cmf")
+    _add_common_output(parser, "label map")
+
+
+def _setup_atlas(parser):
+    sub = parser.add_subparsers(dest="atlas_command", required=True, metavar="{generate,build}")
+    generate = sub.add_parser("generate", help="generate the built-in synthetic atlas")
+    generate.add_argument("--subjects", type=int, default=40)
+    generate.add_argument("--seed", type=int, default=0)
+    _add_common_output(generate, "atlas folder")
+    build = sub.add_parser("build", help="build the adaptive template (SSM + SPM) from an atlas")
+    build.add_argument("atlas_dir")
+    build.add_argument("--exclude", type=int, nargs="*", default=[])
+    _add_common_output(build, "template")
+
+
+def _setup_simulate(parser):
+    parser.add_argument("--atlas", required=True)
+    parser.add_argument("--subject", type=int, required=True)
+    parser.add_argument("--category", required=True, choices=["unilateral-2", "unilateral-3", "bilateral-2"])
+    parser.add_argument("--seed", type=int, default=0)
+    _add_common_output(parser, "case folder")
+
+
+def _setup_plan(parser):
+    parser.add_argument("labels", help="fragment label map (PENGWIN convention)")
+    parser.add_argument("--template", required=True)
+    parser.add_argument("--method", choices=["adaptive", "mirror"], default="adaptive")
+    _add_common_output(parser, "plan folder")
+
+
+def _setup_register(parser):
+    parser.add_argument("labels")
+    parser.add_argument("--views", nargs="+", required=True, metavar="IMG GEOM",
+                        help="one or two pairs: fluoroscopy image and its geometry JSON")
+    parser.add_argument("--plan")
+    _add_common_output(parser, "registration folder")
+
+
+def _setup_render(parser):
+    parser.add_argument("directory", help="a case or output folder")
+    _add_common_output(parser, "image folder")
+
+
+def _setup_view(parser):
+    parser.add_argument("directory")
+
+
+def _setup_demo(parser):
+    parser.add_argument("--out", default="fracture-reduction-demo")
+    parser.add_argument("--category", default="unilateral-2",
+                        choices=["unilateral-2", "unilateral-3", "bilateral-2"])
+    parser.add_argument("--subject", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--overwrite", action="store_true")
+
+
+def _setup_study(parser):
+    parser.add_argument("--atlas", default="builtin")
+    parser.add_argument("--categories", default="unilateral-2,unilateral-3,bilateral-2")
+    parser.add_argument("--methods", default="adaptive,mirror")
+    parser.add_argument("--segmentation", default="cmf")
+    parser.add_argument("--subjects", type=int, nargs="*")
+    parser.add_argument("--scheduler")
+    parser.add_argument("--out", required=True)
+
+
+def run_demo(args) -> int:
+    """Until every stage exists, run what exists and say what is missing."""
+    missing = [name for name, (_, _, runner) in SUBCOMMANDS.items()
+               if name not in ("demo", "study") and getattr(runner, "__name__", "") == "run"]
+    print(f"{PROG} {__version__}: demo")
+    print("built so far: geometry core, image / seed / transform I/O, command line")
+    print("not built yet: " + ", ".join(missing))
+    print("the demo will simulate a case, segment, plan and register it once those stages land.")
+    return 0
+
+
+SUBCOMMANDS = {
+    "segment": ("segment bone fragments from seed points", _setup_segment, _not_built("segmentation", 4)),
+    "atlas": ("generate the built-in atlas, or build an adaptive template", _setup_atlas,
+              _not_built("atlas / template", 3)),
+    "simulate": ("simulate a fractured case with fluoroscopy views", _setup_simulate,
+                 _not_built("fracture simulation", 3)),
+    "plan": ("plan the reduction of a segmented fracture", _setup_plan, _not_built("planning", 6)),
+    "register": ("register fragments to fluoroscopy and compute guidance", _setup_register,
+                 _not_built("3D-2D registration", 7)),
+    "render": ("render plan and guidance images", _setup_render, _not_built("rendering", 8)),
+    "view": ("open an interactive 3D view", _setup_view, _not_built("interactive view", 8)),
+    "demo": ("run the whole workflow on built-in data", _setup_demo, run_demo),
+    "study": ("run the leave-one-out simulation study", _setup_study, _not_built("study", 9)),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=PROG, description=(
+        "Pelvic fracture segmentation, reduction planning and fluoroscopy guidance (LPS millimetres)."))
+    parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true", help="show progress and timing per stage")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, (help_text, setup, _) in SUBCOMMANDS.items():
+        setup(sub.add_parser(name, help=help_text, description=help_text))
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(asctime)s %(message)s", datefmt="%H:%M:%S", stream=sys.stderr)
+    try:
+        return SUBCOMMANDS[args.command][2](args)
+    except (InputError, StageNotBuilt) as error:
+        print(f"{PROG} {args.command}: error: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,37 @@
+import subprocess
+import sys
+
+import pytest
+
+from fracture_reduction import __version__
+from fracture_reduction.cli import SUBCOMMANDS, main
+
+
+def run_cli(*args):
+    return subprocess.run([sys.executable, "-m", "fracture_reduction", *map(str, args)],
+                          capture_output=True, text=True, timeout=120)
+
+
+def test_version():
+    result = run_cli("--version")
+    assert result.returncode == 0 and __version__ in result.stdout
+
+
+@pytest.mark.parametrize("name", sorted(SUBCOMMANDS))
+def test_every_subcommand_has_help(name, capsys):
+    with pytest.raises(SystemExit) as caught:
+        main([name, "--help"])
+    assert caught.value.code == 0
+    assert "usage: fracture-reduction" in capsys.readouterr().out
+
+
+def test_unknown_subcommand_exits_2(capsys):
+    with pytest.raises(SystemExit) as caught:
+        main(["fly"])
+    assert caught.value.code == 2
+
+
+def test_demo_runs_and_says_what_is_missing():
+    result = run_cli("demo")
+    assert result.returncode == 0, result.stderr
+    assert "demo" in result.stdout

@@ -1,0 +1,1 @@
+"""VTK/pyvista rendering of plans and guidance, offscreen-capable."""
