@@ -44,6 +44,8 @@ def _setup_atlas(parser):
     generate = sub.add_parser("generate", help="generate the built-in synthetic atlas")
     generate.add_argument("--subjects", type=int, default=40)
     generate.add_argument("--seed", type=int, default=0)
+    generate.add_argument("--spacing", type=float, default=1.0, help="voxel size, mm (default 1.0)")
+    generate.add_argument("--no-ct", action="store_true", help="label maps only")
     _add_common_output(generate, "atlas folder")
     build = sub.add_parser("build", help="build the adaptive template (SSM + SPM) from an atlas")
     build.add_argument("atlas_dir")
@@ -102,6 +104,16 @@ def _setup_study(parser):
     parser.add_argument("--out", required=True)
 
 
+def run_atlas(args) -> int:
+    if args.atlas_command == "generate":
+        from fracture_reduction.logic.simulation.atlas import AtlasParameters, generate_atlas
+        folder = generate_atlas(args.out, args.subjects, args.seed, AtlasParameters(spacing_mm=args.spacing),
+                                overwrite=args.overwrite, with_ct=not args.no_ct)
+        print(f"atlas of {args.subjects} subjects written to {folder}")
+        return 0
+    raise StageNotBuilt("the adaptive template (atlas build) is not built in this version yet (issue 5)")
+
+
 def run_demo(args) -> int:
     """Until every stage exists, run what exists and say what is missing."""
     missing = [name for name, (_, _, runner) in SUBCOMMANDS.items()
@@ -115,8 +127,7 @@ def run_demo(args) -> int:
 
 SUBCOMMANDS = {
     "segment": ("segment bone fragments from seed points", _setup_segment, _not_built("segmentation", 4)),
-    "atlas": ("generate the built-in atlas, or build an adaptive template", _setup_atlas,
-              _not_built("atlas / template", 3)),
+    "atlas": ("generate the built-in atlas, or build an adaptive template", _setup_atlas, run_atlas),
     "simulate": ("simulate a fractured case with fluoroscopy views", _setup_simulate,
                  _not_built("fracture simulation", 3)),
     "plan": ("plan the reduction of a segmented fracture", _setup_plan, _not_built("planning", 6)),

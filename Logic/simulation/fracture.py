@@ -1,0 +1,273 @@
+"""Fracture simulator (source study section 4.1, after Abdi et al. 2019), with the intraoperative scene.
+
+For one atlas subject: the innominate (both, for bilateral cases) is dissected by random cuboids into
+2 or 3 fragments (each >= 5% of its bone and one connected piece); every fragment of a fractured bone is
+dislocated by its own random rigid T_d (translation uniform 0-20 mm, rotation 0-15 deg about its
+centroid) with collisions rejected; the soft tissue left behind is inpainted; seeds are placed as a
+person would click them. The intraoperative scene applies a random partial reduction T_r
+(``|T_r| < |T_d|``) and simulates fluoroscopy views of it.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+import SimpleITK as sitk
+from scipy import ndimage
+from scipy.spatial.transform import Rotation
+
+from fracture_reduction.logic import io
+from fracture_reduction.logic.errors import InputError
+from fracture_reduction.logic.geometry import (apply_transform, invert, resample_image, rigid_matrix,
+                                                rigid_params, voxel_centers)
+from fracture_reduction.logic.simulation.anatomy import (BONE_NAMES, FRAGMENT_BASE, LEFT_INNOMINATE,
+                                                         RIGHT_INNOMINATE, SACRUM)
+from fracture_reduction.logic.simulation.atlas import load_atlas
+from fracture_reduction.logic.simulation.ct import inpaint
+
+log = logging.getLogger(__name__)
+CATEGORIES = {"unilateral-2": (1, 2), "unilateral-3": (1, 3), "bilateral-2": (2, 2)}  # (bones, fragments)
+MIN_FRAGMENT_FRACTION = 0.05
+MAX_TRANSLATION_MM, MAX_ROTATION_DEG = 20.0, 15.0
+MAX_COLLISION_FRACTION = 0.002  # voxels shared with another bone, relative to the fragment
+SEED_DEPTH_MM = 4.0
+
+
+def check_category(category: str) -> tuple[int, int]:
+    if category not in CATEGORIES:
+        raise InputError(f"category {category!r}: unknown (choose from {', '.join(CATEGORIES)})")
+    return CATEGORIES[category]
+
+
+# --- dissection ---------------------------------------------------------------------------------
+
+def _random_cuboid(points: np.ndarray, rng) -> np.ndarray:
+    """Boolean (N,) of ``points`` inside a random cuboid centred on a random one of them."""
+    center = points[rng.integers(len(points))]
+    rotation = Rotation.random(random_state=rng.integers(2**31)).as_matrix()
+    half = rng.uniform(10.0, 70.0, 3)
+    local = (points - center) @ rotation
+    return np.all(np.abs(local) <= half, axis=1)
+
+
+def _single_piece(mask: np.ndarray) -> np.ndarray | None:
+    """The mask's largest 26-connected piece if the rest is specks (< 1% of it), else None."""
+    components, count = ndimage.label(mask, structure=np.ones((3, 3, 3)))
+    if count == 0:
+        return None
+    sizes = np.bincount(components.ravel())[1:]
+    largest = np.argmax(sizes)
+    if sizes.sum() - sizes[largest] > 0.01 * sizes[largest]:
+        return None
+    return components == largest + 1
+
+
+def dissect(bone_mask: np.ndarray, image: sitk.Image, fragments: int, rng, max_draws: int = 400) -> list:
+    """Split a bone mask (z, y, x) into ``fragments`` connected pieces by random cuboids, largest first.
+
+    Specks a cut leaves are given to the neighbouring piece, so the pieces add up to the bone."""
+    total = np.count_nonzero(bone_mask)
+    points = voxel_centers(image, bone_mask)
+    kji = np.argwhere(bone_mask)
+    for _ in range(max_draws):
+        assignment = np.zeros(len(points), dtype=int)
+        for cut in range(1, fragments):
+            inside = _random_cuboid(points, rng) & (assignment == 0)
+            assignment[inside] = cut
+        pieces = []
+        for piece in range(fragments):
+            mask = np.zeros_like(bone_mask)
+            mask[tuple(kji[assignment == piece].T)] = True
+            pieces.append(mask)
+        if min(np.count_nonzero(p) for p in pieces) < MIN_FRAGMENT_FRACTION * total:
+            continue
+        cores = [_single_piece(p) for p in pieces]
+        if any(c is None for c in cores):
+            continue
+        # specks go to the piece whose core is nearest
+        nearest = np.argmin(np.stack([ndimage.distance_transform_edt(~c) for c in cores]), axis=0)
+        pieces = [bone_mask & (nearest == n) for n in range(fragments)]
+        if all(_single_piece(p) is not None for p in pieces):
+            return sorted(pieces, key=np.count_nonzero, reverse=True)
+    raise RuntimeError(f"no admissible {fragments}-fragment dissection in {max_draws} draws")
+
+
+# --- motions ------------------------------------------------------------------------------------
+
+def random_rigid(rng, max_translation_mm: float, max_rotation_deg: float, center) -> np.ndarray:
+    """Rigid motion about ``center``: translation of uniform length in [0, max), rotation of uniform
+    angle in [0, max) about a uniformly random axis."""
+    direction = rng.normal(size=3)
+    axis = rng.normal(size=3)
+    translation = direction / np.linalg.norm(direction) * rng.uniform(0, max_translation_mm)
+    rotation = axis / np.linalg.norm(axis) * np.radians(rng.uniform(0, max_rotation_deg))
+    return rigid_matrix(np.concatenate([translation, rotation]), center)
+
+
+def partial_reduction(dislocation: np.ndarray, center_preop, rng) -> np.ndarray:
+    """A random intermediate reduction T_r (preoperative -> intraoperative) with |T_r| < |T_d|:
+    a fraction of the way back toward the healthy pose, off the straight path by a little."""
+    undo = rigid_params(invert(dislocation), center_preop)
+    limit_t, limit_r = np.linalg.norm(undo[:3]), np.linalg.norm(undo[3:])
+    for _ in range(100):
+        fraction = rng.uniform(0.2, 0.8)
+        params = fraction * undo + np.concatenate([rng.normal(0, 1.0, 3), np.radians(rng.normal(0, 1.0, 3))])
+        if np.linalg.norm(params[:3]) < limit_t and np.linalg.norm(params[3:]) < limit_r:
+            return rigid_matrix(params, center_preop)
+    return rigid_matrix(0.5 * undo, center_preop)
+
+
+def _move_mask(mask: np.ndarray, image: sitk.Image, motion: np.ndarray) -> np.ndarray:
+    """Boolean array of ``mask`` moved by ``motion`` (LPS), on the same grid (nearest neighbour)."""
+    moving = sitk.GetImageFromArray(mask.astype(np.uint8))
+    moving.CopyInformation(image)
+    return sitk.GetArrayFromImage(resample_image(moving, motion, interpolator=sitk.sitkNearestNeighbor)) > 0
+
+
+def _move_values(values: np.ndarray, image: sitk.Image, motion: np.ndarray, default: float) -> np.ndarray:
+    moving = sitk.GetImageFromArray(values.astype(np.float32))
+    moving.CopyInformation(image)
+    return sitk.GetArrayFromImage(resample_image(moving, motion, default_value=default))
+
+
+def _collides(moved: np.ndarray, others: np.ndarray) -> bool:
+    return np.count_nonzero(moved & others) > MAX_COLLISION_FRACTION * np.count_nonzero(moved)
+
+
+def dislocate(fragments: list[dict], static: np.ndarray, image: sitk.Image, rng, max_draws: int = 200,
+              motion_key: str = "dislocation", draw=None) -> None:
+    """Give each fragment in ``fragments`` (dicts with ``mask``, ``centroid``) a collision-free random
+    motion under ``motion_key``, and its moved mask under ``moved``; ``static`` is everything else."""
+    occupied = static.copy()
+    for fragment in fragments:
+        for _ in range(max_draws):
+            motion = draw(fragment) if draw else random_rigid(rng, MAX_TRANSLATION_MM, MAX_ROTATION_DEG,
+                                                              fragment["centroid"])
+            moved = _move_mask(fragment["mask"], image, motion)
+            lost = np.count_nonzero(fragment["mask"]) - np.count_nonzero(moved)
+            if lost <= 0.01 * np.count_nonzero(fragment["mask"]) and not _collides(moved, occupied):
+                break
+        else:
+            raise RuntimeError(f"fragment {fragment['label']}: no collision-free motion in {max_draws} draws")
+        fragment[motion_key], fragment["moved"] = motion, moved
+        occupied |= moved
+
+
+def compose_scene(ct: np.ndarray, image: sitk.Image, vacated: np.ndarray, fragments: list[dict],
+                  motion_key: str) -> np.ndarray:
+    """CT with ``vacated`` voxels inpainted from the tissue around them and each fragment's bone
+    pasted at its moved position (soft-edged, so partial-volume edges move with the bone)."""
+    spacing = image.GetSpacing()
+    hole = ndimage.binary_dilation(vacated, iterations=2)
+    box = _bounding_box(hole, pad=12)
+    base = ct.astype(np.float32).copy()
+    base[box] = inpaint(base[box], hole[box], spacing)
+    alpha_total = np.zeros(ct.shape, np.float32)
+    content = np.zeros(ct.shape, np.float32)
+    for fragment in fragments:
+        alpha = ndimage.gaussian_filter(ndimage.binary_dilation(fragment["mask"]).astype(np.float32), 0.6)
+        moved_alpha = _move_values(alpha, image, fragment[motion_key], 0.0)
+        content += moved_alpha * _move_values(ct, image, fragment[motion_key], -1000.0)
+        alpha_total += moved_alpha
+    alpha_total = np.clip(alpha_total, 0.0, 1.0)
+    blended = base * (1.0 - alpha_total) + content
+    return np.clip(np.round(blended), -1024, 3071).astype(np.int16)
+
+
+def _bounding_box(mask: np.ndarray, pad: int) -> tuple:
+    kji = np.argwhere(mask)
+    lower = np.maximum(kji.min(0) - pad, 0)
+    upper = np.minimum(kji.max(0) + pad + 1, mask.shape)
+    return tuple(slice(a, b) for a, b in zip(lower, upper))
+
+
+# --- seeds --------------------------------------------------------------------------------------
+
+def place_seeds(mask: np.ndarray, image: sitk.Image, count: int, rng) -> np.ndarray:
+    """``count`` seed points (LPS) at least SEED_DEPTH_MM inside ``mask``, spread apart like a person's
+    clicks (farthest-point choice among deep voxels); in a fragment too thin for that, its deepest voxel."""
+    depth = ndimage.distance_transform_edt(mask, sampling=image.GetSpacing()[::-1])
+    deep = np.argwhere(depth >= SEED_DEPTH_MM)
+    if len(deep) == 0:
+        deep = np.argwhere(depth >= depth.max() - 1e-6)
+    chosen = [deep[rng.integers(len(deep))]]
+    for _ in range(count - 1):
+        distance = np.min(np.linalg.norm(deep[:, None, :] - np.array(chosen)[None], axis=2), axis=1)
+        if distance.max() < 10.0:
+            break
+        candidates = np.flatnonzero(distance >= 0.7 * distance.max())
+        chosen.append(deep[rng.choice(candidates)])
+    kji = np.array(chosen, dtype=float)
+    return np.array([image.TransformContinuousIndexToPhysicalPoint(p[::-1].tolist()) for p in kji])
+
+
+# --- the whole case -----------------------------------------------------------------------------
+
+def simulate_fracture(labels: sitk.Image, ct: sitk.Image, category: str, rng) -> dict:
+    """Fractured preoperative and intraoperative scenes of one healthy subject (atlas labels + CT).
+
+    Returns ``ct`` and ``labels`` (preoperative, fragments in the PENGWIN convention),
+    ``intraoperative_ct`` and ``intraoperative_labels``, ``seeds`` {label: points}, and ``fragments``
+    (list of dicts: label, bone, dislocated, centroid_mm, dislocation, intraoperative)."""
+    bones, pieces = check_category(category)
+    atlas = sitk.GetArrayFromImage(labels)
+    fractured = [LEFT_INNOMINATE, RIGHT_INNOMINATE] if bones == 2 else \
+        [LEFT_INNOMINATE if rng.uniform() < 0.5 else RIGHT_INNOMINATE]
+    fragments = []
+    for bone in BONE_NAMES:
+        masks = dissect(atlas == bone, labels, pieces, rng) if bone in fractured else [atlas == bone]
+        for number, mask in enumerate(masks):
+            fragments.append({"label": FRAGMENT_BASE[bone] + number, "bone": bone, "mask": mask,
+                              "dislocated": bone in fractured,
+                              "centroid": voxel_centers(labels, mask).mean(0)})
+    moving = [f for f in fragments if f["dislocated"]]
+    static = np.zeros(atlas.shape, bool)
+    for f in fragments:
+        if not f["dislocated"]:
+            f["dislocation"] = f["intraoperative"] = np.eye(4)
+            f["moved"] = f["mask"]
+            static |= f["mask"]
+    dislocate(moving, static, labels, rng)
+    ct_array = sitk.GetArrayFromImage(ct)
+    vacated = np.isin(atlas, fractured)
+    preop_ct = compose_scene(ct_array, labels, vacated, moving, "dislocation")
+    preop_labels = _label_array(fragments, atlas.shape)
+    # The intraoperative scene starts from the preoperative one.
+    for f in moving:
+        f["preop_mask"], f["preop_centroid"] = f["moved"], apply_transform(f["dislocation"], f["centroid"])[0]
+    preop = [dict(f, mask=f["preop_mask"]) for f in moving]
+    dislocate(preop, static, labels, rng, motion_key="intraoperative",
+              draw=lambda f: partial_reduction(f["dislocation"], f["preop_centroid"], rng))
+    for f, p in zip(moving, preop):
+        f["intraoperative"], f["intra_mask"] = p["intraoperative"], p["moved"]
+    vacated = np.any([f["preop_mask"] for f in moving], axis=0)
+    intra_ct = compose_scene(preop_ct, labels, vacated, preop, "intraoperative")
+    intra_labels = _label_array([dict(f, moved=f.get("intra_mask", f["moved"])) for f in fragments], atlas.shape)
+    seeds = {}
+    for f in fragments:
+        volume_fraction = np.count_nonzero(f["moved"]) / np.count_nonzero(atlas == f["bone"])
+        count = 1 if (not f["dislocated"] or volume_fraction < 0.3) else int(rng.integers(2, 4))
+        seeds[f["label"]] = place_seeds(f["moved"], labels, count, rng)
+    return {"ct": _like(preop_ct, labels), "labels": _like(preop_labels, labels),
+            "intraoperative_ct": _like(intra_ct, labels), "intraoperative_labels": _like(intra_labels, labels),
+            "seeds": seeds,
+            "fragments": [{"label": f["label"], "bone": BONE_NAMES[f["bone"]], "dislocated": f["dislocated"],
+                           "centroid_mm": np.round(voxel_centers(labels, f["moved"]).mean(0), 4).tolist(),
+                           "volume_ml": round(np.count_nonzero(f["moved"]) * np.prod(labels.GetSpacing()) / 1e3, 3),
+                           "dislocation": np.round(f["dislocation"], 8).tolist(),
+                           "intraoperative": np.round(f["intraoperative"], 8).tolist()} for f in fragments]}
+
+
+def _label_array(fragments: list[dict], shape) -> np.ndarray:
+    array = np.zeros(shape, np.uint8)
+    for f in fragments:
+        array[f["moved"]] = f["label"]
+    return array
+
+
+def _like(array: np.ndarray, reference: sitk.Image) -> sitk.Image:
+    image = sitk.GetImageFromArray(array)
+    image.CopyInformation(reference)
+    return image
