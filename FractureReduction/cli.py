@@ -54,11 +54,25 @@ def _setup_atlas(parser):
 
 
 def _setup_simulate(parser):
-    parser.add_argument("--atlas", required=True)
+    parser.add_argument("--atlas", required=True, help="atlas folder, or 'builtin'")
     parser.add_argument("--subject", type=int, required=True)
-    parser.add_argument("--category", required=True, choices=["unilateral-2", "unilateral-3", "bilateral-2"])
+    parser.add_argument("--category", required=True, help="unilateral-2, unilateral-3 or bilateral-2")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--views", default="ap,inlet", help="comma-separated view names (default ap,inlet)")
+    parser.add_argument("--detector", type=int, default=1024, help="detector pixels per side (default 1024)")
+    parser.add_argument("--pixel-size", type=float, default=0.30, help="detector pixel size, mm (default 0.30)")
     _add_common_output(parser, "case folder")
+
+
+def run_simulate(args) -> int:
+    from fracture_reduction.logic.simulation.atlas import builtin_atlas
+    from fracture_reduction.logic.simulation.case import ViewSettings, simulate_case
+    atlas = builtin_atlas() if args.atlas == "builtin" else args.atlas
+    views = ViewSettings(names=tuple(v.strip() for v in args.views.split(",") if v.strip()),
+                         shape=(args.detector, args.detector), pixel_size_mm=args.pixel_size)
+    folder = simulate_case(atlas, args.subject, args.category, args.seed, args.out, args.overwrite, views)
+    print(f"case written to {folder}")
+    return 0
 
 
 def _setup_plan(parser):
@@ -128,8 +142,7 @@ def run_demo(args) -> int:
 SUBCOMMANDS = {
     "segment": ("segment bone fragments from seed points", _setup_segment, _not_built("segmentation", 4)),
     "atlas": ("generate the built-in atlas, or build an adaptive template", _setup_atlas, run_atlas),
-    "simulate": ("simulate a fractured case with fluoroscopy views", _setup_simulate,
-                 _not_built("fracture simulation", 3)),
+    "simulate": ("simulate a fractured case with fluoroscopy views", _setup_simulate, run_simulate),
     "plan": ("plan the reduction of a segmented fracture", _setup_plan, _not_built("planning", 6)),
     "register": ("register fragments to fluoroscopy and compute guidance", _setup_register,
                  _not_built("3D-2D registration", 7)),

@@ -51,6 +51,12 @@ def _require_file(path) -> Path:
 
 # --- atomic outputs -----------------------------------------------------------------------------
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def check_output(path, overwrite: bool = False) -> Path:
     """Raise InputError if ``path`` exists and ``overwrite`` is false; make its parent folder."""
     path = Path(path)
@@ -70,6 +76,7 @@ def atomic_path(path, overwrite: bool = False):
     os.close(handle)
     try:
         yield Path(temporary)
+        os.chmod(temporary, 0o666 & ~_umask())  # mkstemp makes files private; outputs are ordinary files
         os.replace(temporary, path)
     finally:
         if os.path.exists(temporary):
@@ -83,6 +90,7 @@ def atomic_directory(path, overwrite: bool = False):
     temporary = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
     try:
         yield temporary
+        os.chmod(temporary, 0o777 & ~_umask())
         if path.exists():
             trash = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=path.parent))
             os.replace(path, trash / path.name)

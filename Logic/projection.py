@@ -219,6 +219,15 @@ class CArmGeometry:
             self, source=self.source + params[0:3], detector_center=self.detector_center + params[3:6],
             detector_u=rotation @ self.detector_u, detector_v=rotation @ self.detector_v)
 
+    def moved(self, matrix) -> "CArmGeometry":
+        """The whole C-arm moved rigidly by a 4x4 LPS ``matrix`` (e.g. its placement error)."""
+        matrix = np.asarray(matrix, dtype=float)
+        rotation = matrix[:3, :3]
+        return dataclasses.replace(
+            self, source=rotation @ self.source + matrix[:3, 3],
+            detector_center=rotation @ self.detector_center + matrix[:3, 3],
+            detector_u=rotation @ self.detector_u, detector_v=rotation @ self.detector_v)
+
     # -- persistence --
 
     def to_dict(self) -> dict:

@@ -338,7 +338,7 @@ def generate_atlas(out, subjects: int = 40, seed: int = 0, params: AtlasParamete
         workers = workers or min(os.cpu_count() or 1, subjects)
         if workers > 1:
             import multiprocessing
-            with multiprocessing.get_context("spawn").Pool(workers, initializer=_init_worker) as pool:
+            with multiprocessing.get_context("spawn").Pool(workers, _init_worker, (1,)) as pool:
                 records = pool.starmap(_generate_and_write, jobs)
         else:
             _init_worker()
@@ -356,9 +356,10 @@ def generate_atlas(out, subjects: int = 40, seed: int = 0, params: AtlasParamete
 _WORKER_REFERENCE: Reference | None = None  # per-process cache: the reference is identical for all jobs
 
 
-def _init_worker():
+def _init_worker(threads: int | None = None):
     global _WORKER_REFERENCE
-    sitk.ProcessObject.SetGlobalDefaultNumberOfThreads(1 if (os.cpu_count() or 1) > 1 else 1)
+    if threads:
+        sitk.ProcessObject.SetGlobalDefaultNumberOfThreads(threads)  # the pool already uses every core
     _WORKER_REFERENCE = prepare_reference()
 
 
@@ -401,6 +402,7 @@ def builtin_atlas(subjects: int = 40, seed: int = 0) -> Path:
     """The built-in atlas folder, generated once into the cache (keyed by generator version and seed)."""
     folder = cache_dir() / f"atlas-v{GENERATOR_VERSION}-seed{seed}-n{subjects}"
     if not (folder / "atlas.json").exists():
+        # Label maps only: templates need no CT, and a case regenerates its subject's CT exactly.
         log.info("generating the built-in atlas (%d subjects) into %s", subjects, folder)
-        generate_atlas(folder, subjects, seed, overwrite=True)
+        generate_atlas(folder, subjects, seed, overwrite=True, with_ct=False)
     return folder

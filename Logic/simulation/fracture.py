@@ -106,14 +106,13 @@ def random_rigid(rng, max_translation_mm: float, max_rotation_deg: float, center
     return rigid_matrix(np.concatenate([translation, rotation]), center)
 
 
-def partial_reduction(dislocation: np.ndarray, center_preop, rng) -> np.ndarray:
+def partial_reduction(dislocation: np.ndarray, center_preop, fraction: float, rng) -> np.ndarray:
     """A random intermediate reduction T_r (preoperative -> intraoperative) with |T_r| < |T_d|:
-    a fraction of the way back toward the healthy pose, off the straight path by a little."""
+    about ``fraction`` of the way back toward the healthy pose, off the straight path by a little."""
     undo = rigid_params(invert(dislocation), center_preop)
     limit_t, limit_r = np.linalg.norm(undo[:3]), np.linalg.norm(undo[3:])
     for _ in range(100):
-        fraction = rng.uniform(0.2, 0.8)
-        params = fraction * undo + np.concatenate([rng.normal(0, 1.0, 3), np.radians(rng.normal(0, 1.0, 3))])
+        params = np.clip(fraction + rng.normal(0, 0.05), 0.05, 0.95) * undo + np.concatenate([rng.normal(0, 1.0, 3), np.radians(rng.normal(0, 1.0, 3))])
         if np.linalg.norm(params[:3]) < limit_t and np.linalg.norm(params[3:]) < limit_r:
             return rigid_matrix(params, center_preop)
     return rigid_matrix(0.5 * undo, center_preop)
@@ -132,12 +131,12 @@ def _move_values(values: np.ndarray, image: sitk.Image, motion: np.ndarray, defa
     return sitk.GetArrayFromImage(resample_image(moving, motion, default_value=default))
 
 
-def _collides(moved: np.ndarray, others: np.ndarray) -> bool:
-    return np.count_nonzero(moved & others) > MAX_COLLISION_FRACTION * np.count_nonzero(moved)
+def _collides(moved: np.ndarray, others: np.ndarray, tolerance: float) -> bool:
+    return np.count_nonzero(moved & others) > tolerance * np.count_nonzero(moved)
 
 
 def dislocate(fragments: list[dict], static: np.ndarray, image: sitk.Image, rng, max_draws: int = 200,
-              motion_key: str = "dislocation", draw=None) -> None:
+              motion_key: str = "dislocation", draw=None, tolerance: float = MAX_COLLISION_FRACTION) -> None:
     """Give each fragment in ``fragments`` (dicts with ``mask``, ``centroid``) a collision-free random
     motion under ``motion_key``, and its moved mask under ``moved``; ``static`` is everything else."""
     occupied = static.copy()
@@ -147,7 +146,7 @@ def dislocate(fragments: list[dict], static: np.ndarray, image: sitk.Image, rng,
                                                               fragment["centroid"])
             moved = _move_mask(fragment["mask"], image, motion)
             lost = np.count_nonzero(fragment["mask"]) - np.count_nonzero(moved)
-            if lost <= 0.01 * np.count_nonzero(fragment["mask"]) and not _collides(moved, occupied):
+            if lost <= 0.01 * np.count_nonzero(fragment["mask"]) and not _collides(moved, occupied, tolerance):
                 break
         else:
             raise RuntimeError(f"fragment {fragment['label']}: no collision-free motion in {max_draws} draws")
@@ -205,65 +204,77 @@ def place_seeds(mask: np.ndarray, image: sitk.Image, count: int, rng) -> np.ndar
 
 # --- the whole case -----------------------------------------------------------------------------
 
+def draw_fracture(atlas: np.ndarray, labels: sitk.Image, category: str, rng, attempts: int = 20) -> list[dict]:
+    """Fragments of one case with their masks and motions (healthy ``mask``, ``dislocation``, preoperative
+    ``moved``, ``intraoperative`` motion and ``intra_mask``); a dissection whose fragments cannot move
+    without collisions (a piece locked in a concavity) is drawn again."""
+    bones, pieces = check_category(category)
+    fractured = [LEFT_INNOMINATE, RIGHT_INNOMINATE] if bones == 2 else \
+        [LEFT_INNOMINATE if rng.uniform() < 0.5 else RIGHT_INNOMINATE]
+    static = np.isin(atlas, [b for b in BONE_NAMES if b not in fractured])
+    for _ in range(attempts):
+        fragments = []
+        for bone in BONE_NAMES:
+            masks = dissect(atlas == bone, labels, pieces, rng) if bone in fractured else [atlas == bone]
+            for number, mask in enumerate(masks):
+                fragments.append({"label": FRAGMENT_BASE[bone] + number, "bone": bone, "mask": mask,
+                                  "dislocated": bone in fractured, "centroid": voxel_centers(labels, mask).mean(0),
+                                  "dislocation": np.eye(4), "intraoperative": np.eye(4),
+                                  "moved": mask, "intra_mask": mask})
+        moving = [f for f in fragments if f["dislocated"]]
+        try:
+            dislocate(moving, static, labels, rng)
+            # The intraoperative scene starts from the preoperative one. One reduction stage for the
+            # case (the surgeon works on all fragments), each fragment near it; fragments pulled apart
+            # may touch again on the way back, hence the looser tolerance.
+            preop = [dict(f, mask=f["moved"], centroid=apply_transform(f["dislocation"], f["centroid"])[0])
+                     for f in moving]
+            fraction = rng.uniform(0.2, 0.8)
+            dislocate(preop, static, labels, rng, motion_key="intraoperative", tolerance=0.01,
+                      draw=lambda f: partial_reduction(f["dislocation"], f["centroid"], fraction, rng))
+        except RuntimeError:
+            continue
+        for f, p in zip(moving, preop):
+            f["intraoperative"], f["intra_mask"] = p["intraoperative"], p["moved"]
+        return fragments
+    raise RuntimeError(f"no admissible {category} fracture in {attempts} attempts")
+
+
 def simulate_fracture(labels: sitk.Image, ct: sitk.Image, category: str, rng) -> dict:
     """Fractured preoperative and intraoperative scenes of one healthy subject (atlas labels + CT).
 
     Returns ``ct`` and ``labels`` (preoperative, fragments in the PENGWIN convention),
     ``intraoperative_ct`` and ``intraoperative_labels``, ``seeds`` {label: points}, and ``fragments``
-    (list of dicts: label, bone, dislocated, centroid_mm, dislocation, intraoperative)."""
-    bones, pieces = check_category(category)
+    (list of dicts: label, bone, dislocated, centroid_mm, volume_ml, dislocation, intraoperative)."""
     atlas = sitk.GetArrayFromImage(labels)
-    fractured = [LEFT_INNOMINATE, RIGHT_INNOMINATE] if bones == 2 else \
-        [LEFT_INNOMINATE if rng.uniform() < 0.5 else RIGHT_INNOMINATE]
-    fragments = []
-    for bone in BONE_NAMES:
-        masks = dissect(atlas == bone, labels, pieces, rng) if bone in fractured else [atlas == bone]
-        for number, mask in enumerate(masks):
-            fragments.append({"label": FRAGMENT_BASE[bone] + number, "bone": bone, "mask": mask,
-                              "dislocated": bone in fractured,
-                              "centroid": voxel_centers(labels, mask).mean(0)})
+    fragments = draw_fracture(atlas, labels, category, rng)
     moving = [f for f in fragments if f["dislocated"]]
-    static = np.zeros(atlas.shape, bool)
-    for f in fragments:
-        if not f["dislocated"]:
-            f["dislocation"] = f["intraoperative"] = np.eye(4)
-            f["moved"] = f["mask"]
-            static |= f["mask"]
-    dislocate(moving, static, labels, rng)
-    ct_array = sitk.GetArrayFromImage(ct)
-    vacated = np.isin(atlas, fractured)
-    preop_ct = compose_scene(ct_array, labels, vacated, moving, "dislocation")
-    preop_labels = _label_array(fragments, atlas.shape)
-    # The intraoperative scene starts from the preoperative one.
-    for f in moving:
-        f["preop_mask"], f["preop_centroid"] = f["moved"], apply_transform(f["dislocation"], f["centroid"])[0]
-    preop = [dict(f, mask=f["preop_mask"]) for f in moving]
-    dislocate(preop, static, labels, rng, motion_key="intraoperative",
-              draw=lambda f: partial_reduction(f["dislocation"], f["preop_centroid"], rng))
-    for f, p in zip(moving, preop):
-        f["intraoperative"], f["intra_mask"] = p["intraoperative"], p["moved"]
-    vacated = np.any([f["preop_mask"] for f in moving], axis=0)
-    intra_ct = compose_scene(preop_ct, labels, vacated, preop, "intraoperative")
-    intra_labels = _label_array([dict(f, moved=f.get("intra_mask", f["moved"])) for f in fragments], atlas.shape)
+    preop_ct = compose_scene(sitk.GetArrayFromImage(ct), labels, np.any([f["mask"] for f in moving], axis=0),
+                             moving, "dislocation")
+    preop = [dict(f, mask=f["moved"]) for f in moving]
+    intra_ct = compose_scene(preop_ct, labels, np.any([f["moved"] for f in moving], axis=0), preop,
+                             "intraoperative")
     seeds = {}
     for f in fragments:
         volume_fraction = np.count_nonzero(f["moved"]) / np.count_nonzero(atlas == f["bone"])
         count = 1 if (not f["dislocated"] or volume_fraction < 0.3) else int(rng.integers(2, 4))
         seeds[f["label"]] = place_seeds(f["moved"], labels, count, rng)
-    return {"ct": _like(preop_ct, labels), "labels": _like(preop_labels, labels),
-            "intraoperative_ct": _like(intra_ct, labels), "intraoperative_labels": _like(intra_labels, labels),
+    voxel_ml = np.prod(labels.GetSpacing()) / 1e3
+    return {"ct": _like(preop_ct, labels), "labels": _like(_label_array(fragments, "moved"), labels),
+            "intraoperative_ct": _like(intra_ct, labels),
+            "intraoperative_labels": _like(_label_array(fragments, "intra_mask"), labels),
             "seeds": seeds,
             "fragments": [{"label": f["label"], "bone": BONE_NAMES[f["bone"]], "dislocated": f["dislocated"],
                            "centroid_mm": np.round(voxel_centers(labels, f["moved"]).mean(0), 4).tolist(),
-                           "volume_ml": round(np.count_nonzero(f["moved"]) * np.prod(labels.GetSpacing()) / 1e3, 3),
+                           "volume_ml": round(np.count_nonzero(f["moved"]) * voxel_ml, 3),
                            "dislocation": np.round(f["dislocation"], 8).tolist(),
                            "intraoperative": np.round(f["intraoperative"], 8).tolist()} for f in fragments]}
 
 
-def _label_array(fragments: list[dict], shape) -> np.ndarray:
-    array = np.zeros(shape, np.uint8)
+def _label_array(fragments: list[dict], key: str) -> np.ndarray:
+    array = np.zeros(fragments[0][key].shape, np.uint8)
     for f in fragments:
-        array[f["moved"]] = f["label"]
+        array[f[key]] = f["label"]
     return array
 
 
