@@ -62,9 +62,21 @@ def subject_images(atlas: dict, subject: int) -> tuple[sitk.Image, sitk.Image]:
     return generated["labels"], generated["ct"]
 
 
+def extend_body(ct: sitk.Image, length_mm: float = 150.0) -> sitk.Image:
+    """``ct`` continued above and below (along its third index axis) by repeating its end slices, so
+    that tilted views see a patient who goes on past the scan, not the edge of the scanned slab."""
+    slices = int(np.ceil(length_mm / ct.GetSpacing()[2]))
+    array = np.pad(sitk.GetArrayFromImage(ct), ((slices, slices), (0, 0), (0, 0)), mode="edge")
+    extended = sitk.GetImageFromArray(array)
+    extended.SetSpacing(ct.GetSpacing())
+    extended.SetDirection(ct.GetDirection())
+    extended.SetOrigin(ct.TransformContinuousIndexToPhysicalPoint((0.0, 0.0, -float(slices))))
+    return extended
+
+
 def simulate_views(ct: sitk.Image, isocenter, settings: ViewSettings, rng) -> list[dict]:
     """Fluoroscopy of ``ct`` for each named view: the image array, its nominal and true geometry."""
-    attenuation = hu_to_attenuation(ct)
+    attenuation = hu_to_attenuation(extend_body(ct))
     views = []
     for name in settings.names:
         nominal = nominal_view(name, isocenter, settings.source_axis_mm, settings.source_detector_mm,
