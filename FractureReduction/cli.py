@@ -105,6 +105,7 @@ def _setup_demo(parser):
                         choices=["unilateral-2", "unilateral-3", "bilateral-2"])
     parser.add_argument("--subject", type=int, default=0)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--quick", action="store_true", help="a small 2 mm atlas and coarse views (seconds, not minutes)")
     parser.add_argument("--overwrite", action="store_true")
 
 
@@ -129,13 +130,31 @@ def run_atlas(args) -> int:
 
 
 def run_demo(args) -> int:
-    """Until every stage exists, run what exists and say what is missing."""
+    """The workflow on built-in data: runs every stage built so far and names the ones still missing."""
+    import json
+    from pathlib import Path
+    from fracture_reduction.logic.simulation.atlas import builtin_atlas
+    from fracture_reduction.logic.simulation.case import ViewSettings, simulate_case
+    from fracture_reduction.logic.timing import StageTimer
+    out = Path(args.out)
+    timer = StageTimer()
+    subjects, spacing, views = (6, 2.0, ViewSettings(shape=(256, 256), pixel_size_mm=1.2)) if args.quick \
+        else (40, 1.0, ViewSettings())
+    with timer.stage("atlas (built once, then cached)"):
+        atlas = builtin_atlas(subjects, 0, spacing)
+    with timer.stage("simulate a fractured case"):
+        case = simulate_case(atlas, args.subject, args.category, args.seed, out / "case", args.overwrite, views)
+    record = json.loads((case / "case.json").read_text())
+    print(f"{PROG} {__version__} demo: {args.category}, subject {args.subject}, seed {args.seed}")
+    print(f"{'fragment':>9} {'bone':<17} {'dislocated':<10} {'volume mL':>9}")
+    for fragment in record["fragments"]:
+        print(f"{fragment['label']:>9} {fragment['bone']:<17} {str(fragment['dislocated']):<10} "
+              f"{fragment['volume_ml']:>9.1f}")
+    for stage, seconds in timer.seconds.items():
+        print(f"{stage}: {seconds:.1f} s")
     missing = [name for name, (_, _, runner) in SUBCOMMANDS.items()
                if name not in ("demo", "study") and getattr(runner, "__name__", "") == "run"]
-    print(f"{PROG} {__version__}: demo")
-    print("built so far: geometry core, image / seed / transform I/O, command line")
-    print("not built yet: " + ", ".join(missing))
-    print("the demo will simulate a case, segment, plan and register it once those stages land.")
+    print(f"case written to {case}; stages not built yet: {', '.join(missing)}")
     return 0
 
 

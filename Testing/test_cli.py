@@ -31,7 +31,10 @@ def test_unknown_subcommand_exits_2(capsys):
     assert caught.value.code == 2
 
 
-def test_demo_runs_and_says_what_is_missing():
-    result = run_cli("demo")
+def test_quick_demo_simulates_a_case_and_says_what_is_missing(tmp_path, monkeypatch):
+    monkeypatch.setenv("FRACTURE_REDUCTION_CACHE", str(tmp_path / "cache"))
+    result = subprocess.run([sys.executable, "-m", "fracture_reduction", "demo", "--quick", "--out",
+                             str(tmp_path / "demo")], capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr
-    assert "demo" in result.stdout
+    assert (tmp_path / "demo" / "case" / "case.json").exists()
+    assert "stages not built yet" in result.stdout

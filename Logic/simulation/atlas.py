@@ -398,11 +398,14 @@ def cache_dir() -> Path:
     return Path(root)
 
 
-def builtin_atlas(subjects: int = 40, seed: int = 0) -> Path:
-    """The built-in atlas folder, generated once into the cache (keyed by generator version and seed)."""
-    folder = cache_dir() / f"atlas-v{GENERATOR_VERSION}-seed{seed}-n{subjects}"
+def builtin_atlas(subjects: int = 40, seed: int = 0, spacing_mm: float = 1.0) -> Path:
+    """The built-in atlas folder, generated once into the cache (keyed by generator version, seed,
+    size and spacing)."""
+    spacing = f"-{spacing_mm:g}mm" if spacing_mm != 1.0 else ""
+    folder = cache_dir() / f"atlas-v{GENERATOR_VERSION}-seed{seed}-n{subjects}{spacing}"
     if not (folder / "atlas.json").exists():
         # Label maps only: templates need no CT, and a case regenerates its subject's CT exactly.
         log.info("generating the built-in atlas (%d subjects) into %s", subjects, folder)
-        generate_atlas(folder, subjects, seed, overwrite=True, with_ct=False)
+        generate_atlas(folder, subjects, seed, AtlasParameters(spacing_mm=spacing_mm), overwrite=True,
+                       with_ct=False)
     return folder
