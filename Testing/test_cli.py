@@ -38,3 +38,18 @@ def test_quick_demo_simulates_a_case_and_says_what_is_missing(tmp_path, monkeypa
     assert result.returncode == 0, result.stderr
     assert (tmp_path / "demo" / "case" / "case.json").exists()
     assert "stages not built yet" in result.stdout
+
+
+def test_a_stage_not_built_yet_exits_2_naming_it(tmp_path, capsys):
+    assert main(["render", str(tmp_path), "--out", str(tmp_path / "images")]) == 2
+    message = capsys.readouterr().err.strip()
+    assert "rendering stage is not built" in message and "\n" not in message
+    assert not (tmp_path / "images").exists()
+
+
+def test_bad_input_on_the_command_line_is_one_line_and_exit_2(tmp_path):
+    result = run_cli("simulate", "--atlas", tmp_path / "nowhere", "--subject", "0", "--category", "unilateral-2",
+                     "--out", tmp_path / "case")
+    assert result.returncode == 2
+    assert result.stderr.strip().count("\n") == 0 and "does not exist" in result.stderr
+    assert "Traceback" not in result.stderr and not (tmp_path / "case").exists()
