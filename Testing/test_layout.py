@@ -38,3 +38,15 @@ def test_readme_starts_with_exactly_two_set_up_commands_and_ci_runs_the_second()
     assert len(commands) == 2
     assert "fracture-reduction demo" in commands[0] and "pytest" in commands[1]
     assert "readme_commands.py 2" in (REPO / ".ci" / "run").read_text()
+
+
+def test_every_source_package_is_listed_for_installation():
+    import tomllib
+    config = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]
+    folders = {folder: name for name, folder in config["package-dir"].items()}
+    on_disk = set()
+    for folder, name in folders.items():
+        for init in (REPO / folder).rglob("__init__.py"):
+            relative = init.parent.relative_to(REPO / folder).parts
+            on_disk.add(".".join((name,) + relative))
+    assert on_disk <= set(config["packages"]), on_disk - set(config["packages"])
