@@ -18,12 +18,12 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, replace
 
-import cma
 import numpy as np
 import SimpleITK as sitk
 from scipy import ndimage
 
 from fracture_reduction.logic.errors import InputError
+from fracture_reduction.logic.optimise import cma_minimise
 from fracture_reduction.logic.geometry import (apply_transform, index_to_physical_matrix, invert, mirror_matrix,
                                                 resample_image, rigid_matrix, voxel_centers)
 from fracture_reduction.logic.simulation.anatomy import (BONE_NAMES, LEFT_INNOMINATE, RIGHT_INNOMINATE, SACRUM,
@@ -132,17 +132,9 @@ def register_fragments(target: SoftImage, fragments: list[Fragment], initial: np
         return poses
 
     stds = ([settings.sigma_mm] * 3 + [np.radians(settings.sigma_deg)] * 3) * len(moving)
-    strategy = cma.CMAEvolutionStrategy(np.zeros(6 * len(moving)), 1.0, {
-        "popsize": settings.population, "CMA_stds": stds, "maxiter": settings.max_generations,
-        "seed": settings.seed + 1, "verbose": -9, "tolfun": 1e-4})
-    best_x = np.zeros(6 * len(moving))
-    best = float(plan_cost(target, fragments, poses_of(best_x[None]), settings.overlap_weight)[0])
-    while not strategy.stop():
-        candidates = np.array(strategy.ask())
-        values = plan_cost(target, fragments, poses_of(candidates), settings.overlap_weight)
-        strategy.tell(list(candidates), values.tolist())
-        if values.min() < best:
-            best, best_x = float(values.min()), candidates[np.argmin(values)].copy()
+    objective = lambda x: plan_cost(target, fragments, poses_of(x), settings.overlap_weight)
+    best_x, best, _ = cma_minimise(objective, 6 * len(moving), stds, settings.population,
+                                   settings.max_generations, settings.seed, tolfun=1e-4)
     return poses_of(best_x[None])[0], best
 
 

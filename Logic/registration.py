@@ -29,12 +29,12 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field, replace
 
-import cma
 import numpy as np
 import SimpleITK as sitk
 from scipy import ndimage
 
 from fracture_reduction.logic.errors import InputError
+from fracture_reduction.logic.optimise import cma_minimise
 from fracture_reduction.logic.geometry import (anatomical_terms, apply_transform, compose, invert, rigid_matrix,
                                                 transform_error, voxel_centers)
 from fracture_reduction.logic.projection import CArmGeometry, bin_pixels, hu_to_attenuation
@@ -179,22 +179,6 @@ def _score(views: list[FixedView], bodies: list[Body], poses: np.ndarray, projec
     return score / len(views)
 
 
-def _cma(objective, dimension: int, stds, population: int, max_generations: int, seed: int):
-    """Minimise ``objective`` (vectorised over rows) from 0 with CMA-ES; returns best x, best f, f(0)."""
-    options = {"popsize": population, "CMA_stds": list(stds), "maxiter": max_generations, "seed": seed + 1,
-               "verbose": -9, "tolfun": 1e-5, "tolx": 1e-3}
-    start = float(objective(np.zeros((1, dimension)))[0])
-    strategy = cma.CMAEvolutionStrategy(np.zeros(dimension), 1.0, options)
-    best_x, best_f = np.zeros(dimension), start
-    while not strategy.stop():
-        candidates = np.array(strategy.ask())
-        values = objective(candidates)
-        strategy.tell(list(candidates), values.tolist())
-        if values.min() < best_f:
-            best_f, best_x = float(values.min()), candidates[np.argmin(values)].copy()
-    return best_x, best_f, start
-
-
 def _rigid_stds(count: int, sigma_mm: float, sigma_deg: float) -> list[float]:
     return ([sigma_mm] * 3 + [np.radians(sigma_deg)] * 3) * count
 
@@ -213,7 +197,7 @@ def solve_rigid(views_fixed: list[FixedView], bodies: list[Body], initial: np.nd
 
     projections = [v.geometry.projection_matrix for v in views_fixed]
     objective = lambda x: -_score(views_fixed, bodies, poses_of(x), projections, settings.smoothing_px)
-    best, value, start = _cma(objective, 6 * count, _rigid_stds(count, sigma_mm, sigma_deg), level.population,
+    best, value, start = cma_minimise(objective, 6 * count, _rigid_stds(count, sigma_mm, sigma_deg), level.population,
                               level.max_generations, seed)
     return poses_of(best[None])[0], -value, -start
 
@@ -233,7 +217,7 @@ def solve_geometry_9dof(view: FixedView, bodies: list[Body], level: Level, setti
         score[:] = gradient_orientation(view, drrs, settings.smoothing_px)
         return -score
 
-    best, value, start = _cma(objective, 9, stds, level.population, level.max_generations, seed)
+    best, value, start = cma_minimise(objective, 9, stds, level.population, level.max_generations, seed)
     return view.geometry.perturbed(best), -value, -start
 
 
