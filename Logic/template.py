@@ -1313,3 +1313,33 @@ def dice(a: np.ndarray, b: np.ndarray) -> float:
     a, b = np.asarray(a, bool), np.asarray(b, bool)
     total = a.sum() + b.sum()
     return float(2.0 * np.logical_and(a, b).sum() / total) if total else 1.0
+
+
+# --- the built-in template ------------------------------------------------------------------------------------
+
+SHIPPED_TEMPLATE_EXCLUDES = (0,)  # Resources/template is built without subject 0, the demo's default case
+
+
+def shipped_template() -> Path:
+    """The template shipped in ``Resources/template``: the built-in atlas without subject 0
+    (rebuild: ``fracture-reduction atlas build builtin --exclude 0 --out Resources/template --overwrite``)."""
+    from importlib.resources import files
+    return Path(str(files("fracture_reduction.resources") / "template"))
+
+
+def builtin_template(exclude=(), subjects: int = 40, seed: int = 0, spacing_mm: float = 2.0) -> Path:
+    """A template of the built-in atlas leaving out the subjects ``exclude``: the shipped one when it
+    matches, else built once into the cache (the pairwise registrations are cached too, so each further
+    leave-one-out template costs seconds)."""
+    from fracture_reduction.logic.simulation.atlas import builtin_atlas, cache_dir
+    exclude = tuple(sorted(int(k) for k in exclude))
+    shipped = shipped_template()
+    if (subjects, seed, spacing_mm, exclude) == (40, 0, 2.0, SHIPPED_TEMPLATE_EXCLUDES) and \
+            (shipped / "template.json").exists():
+        return shipped
+    tag = "-".join(str(k) for k in exclude) or "none"
+    folder = cache_dir() / f"template-v{FORMAT_VERSION}-seed{seed}-n{subjects}-{spacing_mm:g}mm-exclude-{tag}"
+    if not (folder / "template.json").exists():
+        build_template(builtin_atlas(subjects, seed), folder, exclude=exclude, spacing_mm=spacing_mm,
+                       overwrite=True)
+    return folder
