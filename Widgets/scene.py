@@ -13,7 +13,22 @@ import SimpleITK as sitk
 import vtk
 from vtk.util.numpy_support import numpy_to_vtk
 
+from fracture_reduction.logic.errors import InputError
 from fracture_reduction.logic.geometry import apply_transform, index_to_physical_matrix
+from fracture_reduction.logic.io import atomic_path
+
+def _prefer_headless_opengl() -> None:
+    """Without a display on Linux, ask VTK for its EGL window first (where libEGL exists), so that it
+    does not try X and warn "bad X server connection" before falling back to offscreen rendering."""
+    import ctypes.util
+    import os
+    import sys
+    if (sys.platform.startswith("linux") and not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY")
+            and ctypes.util.find_library("EGL")):
+        os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
+
+
+_prefer_headless_opengl()
 
 # Camera presets for a supine patient: (direction from the focal point to the camera, view-up), LPS.
 CAMERAS = {
@@ -61,12 +76,16 @@ def moved(surface: pv.PolyData, matrix) -> pv.PolyData:
     return copy.compute_normals(auto_orient_normals=True)
 
 
-def render(meshes: list[tuple[pv.PolyData, str, float]], path, camera: str = "ap",
-           size=(800, 800), title: str | None = None) -> str:
-    """Render ``(mesh, colour, opacity)`` triples offscreen from a camera preset and save a PNG."""
+def scene_plotter(meshes: list[tuple[pv.PolyData, str, float]], camera: str = "ap", size=(800, 800),
+                  title: str | None = None, legend: list[tuple[str, str]] | None = None,
+                  off_screen: bool = True) -> pv.Plotter:
+    """A plotter showing ``(mesh, colour, opacity)`` triples from a camera preset, with an optional
+    title and ``(text, colour)`` legend entries; ``off_screen=False`` for an interactive window."""
     if camera not in CAMERAS:
-        raise ValueError(f"camera {camera!r}: choose from {', '.join(CAMERAS)}")
-    plotter = pv.Plotter(off_screen=True, window_size=list(size))
+        raise InputError(f"camera {camera!r}: choose from {', '.join(CAMERAS)}")
+    if not meshes:
+        raise InputError("nothing to render: no surfaces")
+    plotter = pv.Plotter(off_screen=off_screen, window_size=list(size))
     plotter.set_background("white")
     for mesh, color, opacity in meshes:
         plotter.add_mesh(mesh, color=color, opacity=opacity, smooth_shading=True, specular=0.2)
@@ -78,6 +97,21 @@ def render(meshes: list[tuple[pv.PolyData, str, float]], path, camera: str = "ap
     plotter.camera.view_angle = 25.0
     if title:
         plotter.add_text(title, font_size=12, color="black")
-    plotter.screenshot(str(path))
-    plotter.close()
+    if legend:
+        plotter.add_legend([[text, color] for text, color in legend], bcolor="white", face="rectangle",
+                           size=(0.3, 0.04 * len(legend)), loc="lower left")
+    return plotter
+
+
+def render(meshes: list[tuple[pv.PolyData, str, float]], path, camera: str = "ap",
+           size=(800, 800), title: str | None = None, legend: list[tuple[str, str]] | None = None,
+           overwrite: bool = True) -> str:
+    """Render ``(mesh, colour, opacity)`` triples offscreen from a camera preset and save a PNG
+    (atomically; an existing file is replaced only with ``overwrite``)."""
+    plotter = scene_plotter(meshes, camera, size, title, legend)
+    try:
+        with atomic_path(path, overwrite) as temporary:
+            plotter.screenshot(str(temporary))
+    finally:
+        plotter.close()
     return str(path)

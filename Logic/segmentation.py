@@ -1,0 +1,1071 @@
+"""Fragment segmentation from seed points (source study section 3.1, Eqs. 1-2), and the baseline.
+
+``segment(ct, seeds, method="cmf" | "region-grow")`` labels every seeded fragment of a CT at once;
+``segment_files`` is the same from and to files (the ``segment`` command).
+
+**CMF (default).** The N-label convex relaxation of Eq. (1) - labels: background and one per seeded
+fragment - solved by Yuan et al.'s continuous max-flow (primal-dual augmented Lagrangian: source flow
+``ps``, sink flows ``p_i <= C_i``, spatial flows ``|q_i| <= alpha``, multipliers ``u_i``; arg-max of u):
+
+- ``C_background = D1 = P(bone | HU)``: the posterior of bone from the two-component (trabecular,
+  cortical) Gaussian mixture of bone HU against the soft-tissue mixture (fat, muscle), fitted on atlas CTs
+  and shipped in ``Resources/bone_intensity_model.json`` (``Resources/tools/fit_bone_intensity.py``
+  refits it), made non-decreasing in HU. Two refinements: the trabecular component is re-estimated from
+  the HU around the seeds (:func:`adapt_to_seeds`: bone density varies between patients), and a voxel
+  beside soft tissue and dense cortex counts as bone only if it is at least half bone by its HU
+  (:func:`partial_volume_probability`: the halo that blurring spreads around the cortex is not bone).
+- ``C_n = beta * D2n``, ``D2n = 1 - exp(-T_n / L)``: ``T_n`` is the gradient-weighted geodesic distance
+  from label n's seeds by fast marching (SimpleITK) through the bone-like voxels, with local cost
+  ``exp(|grad I_w| / s_w)``: ``I_w`` is the CT clipped to [soft tissue mean, trabecular mean + k SD]
+  HU (``k = distance_window_sd``, 2), so crossing from bone into a gap of soft tissue (a fracture line, a
+  joint space) is dear, and so is crossing the dense ridge where two fragments press together (a contact
+  shows no gap, but is brighter than trabecular bone), while the cortex / trabecular transition inside a
+  bone costs little (the cortex is clipped at the window's top; if a seed lies above the top, on dense
+  cortex, the window stops at the trabecular mean, as its front could not leave the seed cheaply);
+  ``s_w = distance_gradient_scale`` (15 HU/mm), ``L = distance_scale_mm`` (20 mm). Near its seeds a
+  fragment is cheap; far from every seed ``D2n -> 1``, the bone / background decision becomes
+  ``P(bone) > beta`` (even odds for beta = 0.5) and which fragment a voxel joins is left to the
+  regulariser, which cuts where the boundary is short and on an edge.
+  Every fragment competes wherever its front arrives (``contest_margin_mm`` unlimited by default): a
+  fragment touching another over a contact patch is reached by the other's front too, and a margin on T
+  made it no candidate in the far part of its own bone, which then went wholesale to the neighbour.
+- Regulariser ``gamma * g |grad u_n|`` with Eq. (2), ``g = 1 + exp(-|grad I| / s)``: ``|grad I|`` is the
+  gradient magnitude (HU/mm) of the CT smoothed by a Gaussian of ``gradient_sigma_mm`` (1 mm) and
+  ``s = gradient_scale`` (100 HU/mm: noise and texture give g near 2, a cortical edge g near 1). The costs
+  are dimensionless and carry ``data_weight`` (16) per mm: ``alpha = gamma * g / data_weight`` mm, the
+  scale at which gamma = 3 removes specks and fills pits without eroding a 2 mm plate of bone.
+
+It is solved coarse to fine, on narrow bands, in physical units (spacing, origin and direction of the
+CT honoured): on a grid of about 2 mm wherever labels compete (a fragment wherever its front arrives, or
+within ``contest_margin_mm`` of the nearest fragment's T if set; background next to the pointwise bone
+surface), then at
+the CT's resolution within a coarse voxel of the coarse boundaries (two inside the bone for fracture
+lines), and where the CT looks like soft tissue inside the coarse bone. Each label's flows live only
+where it is a candidate; its known neighbours enter as boundary terms. Iterations stop when the flow
+residual stops falling. Each label then keeps the pieces connected to its seeds (an orphan joins the
+fragment it touches most) and its enclosed cavities (marrow) are filled.
+
+**Region-grow (baseline, Fornaro et al. 2010).** Adaptive (Otsu) threshold of cortical bone in the region
+of interest, region growing of trabecular bone from it (HU above a threshold adapted to the seeds'
+surroundings, connected to the cortex), hole filling, then graph-cut separation of the fragments from one
+seed each (a min-cut whose edges are cheap through dark voxels - joint spaces, fracture gaps - with a
+weak distance-to-seed term, solved on a 2 mm grid with the same max-flow code).
+
+Bad input raises :class:`InputError` with one line: a seed outside the image or in air (< -500 HU), one
+voxel seeded with two labels, a label without seeds, a label that comes out empty (e.g. seeded only in
+soft tissue: seeds are hard constraints only where the CT is denser than soft tissue).
+
+Arrays are indexed [z, y, x]; ``spacing`` arguments are (x, y, z) mm as ``sitk.Image.GetSpacing()``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sparse
+import SimpleITK as sitk
+from scipy import ndimage
+
+from . import io
+from .errors import InputError
+from .geometry import physical_to_continuous_index
+from .timing import StageTimer
+
+log = logging.getLogger(__name__)
+
+METHODS = ("cmf", "region-grow")
+AIR_HU = -500.0
+HU_RANGE = (-1024, 3071)
+BIG_COST = 1e3  # a label excluded at a voxel (its flow is unbounded, so its u goes to 0)
+
+
+# --- intensity model (D1) -----------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class IntensityModel:
+    """Gaussian mixtures of bone HU (trabecular, cortical) and of the soft tissue around bone.
+
+    Each mixture is a list of ``(weight, mean_hu, sd_hu)``; ``bone_prior`` is the fraction of bone in
+    the band of ``band_mm`` around the bone surface where the tissue was sampled."""
+    bone: tuple
+    tissue: tuple
+    bone_prior: float
+    band_mm: float = 3.0
+    source: dict = field(default_factory=dict, compare=False)
+
+    @property
+    def soft_tissue(self) -> tuple:
+        """(weight, mean, sd) of the main soft-tissue component (muscle around the pelvis)."""
+        return max(self.tissue, key=lambda c: c[0])
+
+    @property
+    def trabecular(self) -> tuple:
+        return min(self.bone, key=lambda c: c[1])
+
+    def to_json(self) -> dict:
+        names = ("trabecular", "cortical")
+        return {"format": "fracture-reduction bone intensity model", "version": 1,
+                "bone": [{"name": names[k] if k < 2 else f"bone_{k}", "weight": w, "mean_hu": m, "sd_hu": s}
+                         for k, (w, m, s) in enumerate(self.bone)],
+                "tissue": [{"weight": w, "mean_hu": m, "sd_hu": s} for w, m, s in self.tissue],
+                "bone_prior": self.bone_prior, "band_mm": self.band_mm, "source": self.source}
+
+    @classmethod
+    def from_json(cls, document: dict) -> "IntensityModel":
+        def mixture(items):
+            return tuple((float(c["weight"]), float(c["mean_hu"]), float(c["sd_hu"])) for c in items)
+        return cls(mixture(document["bone"]), mixture(document["tissue"]), float(document["bone_prior"]),
+                   float(document.get("band_mm", 3.0)), document.get("source", {}))
+
+
+def load_intensity_model(path=None) -> IntensityModel:
+    """The shipped model (``Resources/bone_intensity_model.json``) or the one at ``path``."""
+    if path is None:
+        from fracture_reduction.resources import resource_path
+        path = resource_path("bone_intensity_model.json")
+    document = io.read_json(path)
+    try:
+        return IntensityModel.from_json(document)
+    except (KeyError, TypeError, ValueError) as error:
+        raise InputError(f"{path}: not a bone intensity model ({error})") from None
+
+
+def fit_gaussian_mixture(values, means, sds, iterations: int = 200, tolerance: float = 1e-7) -> tuple:
+    """1D Gaussian mixture by EM over the integer-HU histogram of ``values``, from initial ``means`` /
+    ``sds``; returns ``((weight, mean, sd), ...)`` sorted by mean."""
+    values = np.rint(np.asarray(values, float)).astype(np.int64)
+    lo = values.min()
+    counts = np.bincount(values - lo).astype(float)
+    x = np.arange(len(counts), dtype=float) + lo
+    keep = counts > 0
+    x, counts = x[keep], counts[keep]
+    k = len(means)
+    weights = np.full(k, 1.0 / k)
+    means, sds = np.asarray(means, float).copy(), np.asarray(sds, float).copy()
+    previous = -np.inf
+    for _ in range(iterations):
+        log_density = (np.log(weights)[:, None] - np.log(sds)[:, None]
+                       - 0.5 * ((x[None] - means[:, None]) / sds[:, None]) ** 2)
+        top = log_density.max(0)
+        responsibility = np.exp(log_density - top)
+        total = responsibility.sum(0)
+        responsibility /= total
+        likelihood = float(np.sum(counts * (np.log(total) + top)))
+        mass = responsibility @ counts
+        weights = mass / mass.sum()
+        means = (responsibility * x) @ counts / mass
+        sds = np.sqrt(np.maximum((responsibility * (x[None] - means[:, None]) ** 2) @ counts / mass, 1.0))
+        if abs(likelihood - previous) <= tolerance * abs(likelihood):
+            break
+        previous = likelihood
+    order = np.argsort(means)
+    return tuple((float(weights[i]), float(means[i]), float(sds[i])) for i in order)
+
+
+def fit_intensity_model(bone_hu, tissue_hu, bone_prior: float, band_mm: float, source=None) -> IntensityModel:
+    """Fit the bone mixture (trabecular, cortical) and the soft-tissue mixture around bone (fat, muscle)
+    from HU samples."""
+    bone = fit_gaussian_mixture(bone_hu, [300.0, 1200.0], [100.0, 200.0])
+    tissue = fit_gaussian_mixture(tissue_hu, [-100.0, 40.0], [30.0, 30.0])
+    return IntensityModel(bone, tissue, float(bone_prior), float(band_mm), source or {})
+
+
+def intensity_samples(labels: np.ndarray, ct: np.ndarray, spacing, band_mm: float = 4.0, halo_mm: float = 1.5,
+                      bone_values=(1, 2, 3)) -> tuple[np.ndarray, np.ndarray, float]:
+    """HU samples of one atlas subject: all bone voxels (``labels`` in ``bone_values``), the body's
+    soft tissue between ``halo_mm`` and ``band_mm`` outside the bone surface (beyond the partial-volume
+    halo, which :func:`partial_volume_probability` handles), and the bone fraction of the band of
+    ``band_mm`` on both sides of the surface.
+
+    ``labels`` and ``ct`` are arrays [z, y, x] on one grid (spacing (x, y, z) mm); other labels (the
+    lumbar spine, 4) are left out of both samples."""
+    bone = np.isin(labels, bone_values)
+    other = (labels > 0) & ~bone
+    sampling = np.asarray(spacing, float)[::-1]
+    outside = ndimage.distance_transform_edt(~bone, sampling=sampling)
+    inside = ndimage.distance_transform_edt(bone, sampling=sampling)
+    body = ct > AIR_HU
+    near = ~bone & ~other & body & (outside <= band_mm)
+    tissue = near & (outside > halo_mm)
+    bone_band = bone & (inside <= band_mm)
+    prior = np.count_nonzero(bone_band) / max(1, np.count_nonzero(bone_band) + np.count_nonzero(near))
+    return ct[bone].astype(np.float32), ct[tissue].astype(np.float32), float(prior)
+
+
+def adapt_to_seeds(model: IntensityModel, ct: np.ndarray, seeds_kji: dict, spacing,
+                   radius_mm: float = 5.0, minimum: int = 200) -> IntensityModel:
+    """The model with its trabecular component re-estimated from the CT around the seeds.
+
+    Bone density varies between patients (an osteoporotic pelvis's trabecular bone can sit at 150 HU,
+    half the atlas's): the HU within ``radius_mm`` of the seeds that lie in bone (:func:`hard_seeds`),
+    above the soft-tissue level, give the component's mean and SD robustly (median, 1.4826 MAD; the SD
+    kept within 30 HU and twice the atlas's); the cortical component and the tissue are kept. With fewer
+    than ``minimum`` voxels the model is returned unchanged."""
+    voxels = [v for v in hard_seeds(ct, seeds_kji, model).values() if len(v)]
+    if not voxels:
+        return model
+    sample = _ball_around(np.concatenate(voxels), radius_mm, spacing, ct.shape)
+    values = ct[tuple(sample.T)].astype(float)
+    _, tissue_mean, tissue_sd = model.soft_tissue
+    values = values[values > tissue_mean + 2.0 * tissue_sd]
+    if len(values) < minimum:
+        return model
+    weight, _, atlas_sd = model.trabecular
+    median = float(np.median(values))
+    sd = float(np.clip(1.4826 * np.median(np.abs(values - median)), 30.0, 2.0 * atlas_sd))
+    bone = tuple(sorted([(weight, median, sd)] + [c for c in model.bone if c != model.trabecular],
+                        key=lambda c: c[1]))
+    return IntensityModel(bone, model.tissue, model.bone_prior, model.band_mm,
+                          dict(model.source, adapted={"trabecular_mean_hu": median, "trabecular_sd_hu": sd}))
+
+
+def _ball_around(voxels: np.ndarray, radius_mm: float, spacing, shape) -> np.ndarray:
+    """The distinct voxel indices [z, y, x] within ``radius_mm`` of any of ``voxels`` (k, 3), inside
+    ``shape`` (spacing (x, y, z) mm)."""
+    spacing_zyx = np.asarray(spacing, float)[::-1]
+    reach = np.floor(radius_mm / spacing_zyx).astype(int)
+    offsets = np.stack(np.meshgrid(*[np.arange(-r, r + 1) for r in reach], indexing="ij"), -1).reshape(-1, 3)
+    offsets = offsets[np.linalg.norm(offsets * spacing_zyx, axis=1) <= radius_mm]
+    ball = (np.asarray(voxels).reshape(-1, 3)[:, None, :] + offsets[None]).reshape(-1, 3)
+    return np.unique(ball[np.all((ball >= 0) & (ball < shape), axis=1)], axis=0)
+
+
+def _mixture_density(hu: np.ndarray, mixture) -> np.ndarray:
+    density = np.zeros(hu.shape)
+    for weight, mean, sd in mixture:
+        density += weight / (sd * np.sqrt(2 * np.pi)) * np.exp(-0.5 * ((hu - mean) / sd) ** 2)
+    return density
+
+
+def bone_probability_table(model: IntensityModel) -> np.ndarray:
+    """P(bone | HU) for every integer HU of ``HU_RANGE`` (index ``hu - HU_RANGE[0]``), float32.
+
+    Forced non-decreasing in HU: denser than a bone-like value is at least as bone-like (the two
+    mixtures' tails would otherwise cross again far from the data)."""
+    hu = np.arange(HU_RANGE[0], HU_RANGE[1] + 1, dtype=float)
+    bone = model.bone_prior * _mixture_density(hu, model.bone)
+    tissue = (1.0 - model.bone_prior) * _mixture_density(hu, model.tissue)
+    posterior = bone / np.maximum(bone + tissue, 1e-300)
+    posterior[hu < min(m for _, m, _ in model.tissue)] = 0.0
+    return np.maximum.accumulate(posterior).astype(np.float32)
+
+
+def bone_probability(hu: np.ndarray, model: IntensityModel | None = None, table=None) -> np.ndarray:
+    """D1: P(bone | HU) of an array of HU values (float32, same shape)."""
+    table = bone_probability_table(model or load_intensity_model()) if table is None else table
+    index = np.clip(np.rint(hu), HU_RANGE[0], HU_RANGE[1]).astype(np.int32) - HU_RANGE[0]
+    return table[index]
+
+
+# --- image features (g, D2) ---------------------------------------------------------------------
+
+def _image(array: np.ndarray, spacing) -> sitk.Image:
+    image = sitk.GetImageFromArray(array)
+    image.SetSpacing([float(s) for s in spacing])
+    return image
+
+
+def gradient_magnitude(array: np.ndarray, spacing, sigma_mm: float = 1.0) -> np.ndarray:
+    """|grad I| in HU/mm of ``array`` [z, y, x] (spacing (x, y, z) mm) smoothed by a Gaussian of
+    ``sigma_mm`` (recursive Gaussian derivatives, in physical units)."""
+    image = _image(np.asarray(array, np.float32), spacing)
+    return sitk.GetArrayFromImage(sitk.GradientMagnitudeRecursiveGaussian(image, float(sigma_mm)))
+
+
+def edge_weight(gradient: np.ndarray, scale_hu_per_mm: float) -> np.ndarray:
+    """Eq. (2): g = 1 + exp(-|grad I| / s), in (1, 2]; low on edges, 2 in flat regions."""
+    return (1.0 + np.exp(-gradient / np.float32(scale_hu_per_mm))).astype(np.float32)
+
+
+def geodesic_distance(speed: np.ndarray, spacing, seeds_kji: np.ndarray, stop: float = np.inf) -> np.ndarray:
+    """Arrival time (mm-equivalent) of a front leaving ``seeds_kji`` (k, 3 voxel indices [z, y, x]) with
+    local ``speed`` (array [z, y, x], 0 = impassable), by SimpleITK's fast marching; ``inf`` where the
+    front does not reach (or beyond ``stop``)."""
+    marcher = sitk.FastMarchingImageFilter()
+    marcher.SetTrialPoints([tuple(int(v) for v in p[::-1]) for p in np.atleast_2d(seeds_kji)])
+    if np.isfinite(stop):
+        marcher.SetStoppingValue(float(stop))
+    arrival = sitk.GetArrayFromImage(marcher.Execute(_image(np.asarray(speed, np.float32), spacing)))
+    arrival[arrival > 1e30] = np.inf
+    if np.isfinite(stop):
+        arrival[arrival > stop] = np.inf
+    return arrival
+
+
+# --- continuous max-flow on a narrow band -------------------------------------------------------
+
+@dataclass
+class BandGraph:
+    """All labels' domains stacked: label-node ``j`` is band voxel ``node[j]`` of label ``label_index[j]``.
+
+    ``grad`` maps label-node values to flows on the edges between face neighbours of one label's domain
+    (forward differences / spacing, rows ordered by node); ``div = -grad^T``; ``incident`` sums half the
+    squared flows of a node's edges; ``edge_mean`` averages a node value onto its edges; ``gather``
+    sums label-node values per band voxel. ``boundary`` [label-node] holds the regulariser's pull of the
+    voxels outside a domain (their u is known), to be added to the costs per unit of alpha."""
+    node: np.ndarray
+    label_index: np.ndarray
+    grad: sparse.csr_matrix
+    div: sparse.csr_matrix
+    incident: sparse.csr_matrix
+    edge_mean: sparse.csr_matrix
+    gather: sparse.csr_matrix
+    boundary: np.ndarray
+    band_size: int
+    step: float
+
+
+def band_graph(band_flat: np.ndarray, domains: list[np.ndarray], shape, spacing,
+               known: np.ndarray | None = None) -> BandGraph:
+    """Build the stacked graph. ``band_flat``: sorted flat indices (into an array of ``shape`` [z, y, x])
+    of the band voxels; ``domains[i]``: boolean over the band, where label i is solved.
+
+    ``known`` (label-index array of ``shape``) gives u outside the domains: a neighbour outside label i's
+    domain has u_i = [known == i] if it is outside the band, else 0. Each such face adds
+    ``(1 - 2 u_i) / h`` to ``boundary`` (the exact anisotropic term alpha |u_i(x) - u_i(y)| / h, linear
+    in u_i(x) since u_i(y) is 0 or 1); image borders are free (Neumann)."""
+    spacing_zyx = np.asarray(spacing, float)[::-1]
+    strides = np.cumprod((1,) + tuple(shape[::-1][:-1]))[::-1]  # C-order strides of [z, y, x]
+    coordinates = np.unravel_index(band_flat, shape)
+    in_band = np.zeros(int(np.prod(shape)), bool)
+    in_band[band_flat] = True
+    known_flat = None if known is None else known.ravel()
+    nodes, labels, boundary, edge_blocks = [], [], [], []
+    offset = 0
+    for i, domain in enumerate(domains):
+        members = np.flatnonzero(domain)
+        flat = band_flat[members]
+        pull = np.zeros(len(members), np.float32)
+        for axis in range(3):
+            h = spacing_zyx[axis]
+            for sign in (1, -1):
+                if sign > 0:
+                    inside = coordinates[axis][members] < shape[axis] - 1
+                else:
+                    inside = coordinates[axis][members] > 0
+                neighbour = flat[inside] + sign * strides[axis]
+                position = np.minimum(np.searchsorted(flat, neighbour), len(flat) - 1)
+                linked = flat[position] == neighbour
+                if sign > 0:
+                    a = np.flatnonzero(inside)[linked]
+                    edge_blocks.append((a + offset, position[linked] + offset, np.full(len(a), 1.0 / h)))
+                if known_flat is not None:
+                    outside = np.flatnonzero(inside)[~linked]
+                    others = neighbour[~linked]
+                    value = np.where(in_band[others], 0.0, known_flat[others] == i)
+                    pull += np.bincount(outside, (1.0 - 2.0 * value) / h, len(pull)).astype(np.float32)
+        nodes.append(members)
+        labels.append(np.full(len(members), i, np.int32))
+        boundary.append(pull)
+        offset += len(members)
+    a = np.concatenate([e[0] for e in edge_blocks])
+    b = np.concatenate([e[1] for e in edge_blocks])
+    weight = np.concatenate([e[2] for e in edge_blocks]).astype(np.float32)
+    order = np.argsort(a, kind="stable")  # edges by node: a node's flows sit together in memory
+    a, b, weight = a[order], b[order], weight[order]
+    edges = len(a)
+    rows = np.repeat(np.arange(edges), 2)
+    cols = np.stack([a, b], 1).ravel()
+    grad = sparse.csr_matrix((np.stack([-weight, weight], 1).ravel(), (rows, cols)), shape=(edges, offset))
+    halves = sparse.csr_matrix((np.full(2 * edges, 0.5, np.float32), (rows, cols)), shape=(edges, offset))
+    node = np.concatenate(nodes)
+    gather = sparse.csr_matrix((np.ones(offset, np.float32), (node, np.arange(offset))),
+                               shape=(len(band_flat), offset))
+    # step below 2 / ||grad||^2 = 2 / (4 sum 1/h^2) (Yuan et al. use 0.11 at unit spacing)
+    step = 0.33 / float(np.sum(1.0 / spacing_zyx ** 2))
+    return BandGraph(node, np.concatenate(labels), grad, (-grad.T).tocsr(), halves.T.tocsr(), halves, gather,
+                     np.concatenate(boundary), len(band_flat), step)
+
+
+def continuous_max_flow(graph: BandGraph, costs: np.ndarray, alpha: np.ndarray, u0: np.ndarray | None = None,
+                        cc: float = 0.3, max_iterations: int = 300, tolerance: float = 1e-4,
+                        patience: int = 4, check_every: int = 5) -> tuple[np.ndarray, dict]:
+    """Yuan et al.'s continuous max-flow for the Potts model on ``graph``.
+
+    ``costs``, ``alpha``, ``u0`` are per label-node (float32, ``len(graph.node)``): the label's cost
+    ``C_i(x)``, the flow bound ``alpha(x)`` and an initial labelling function. Every ``check_every``
+    iterations the mean flow residual ``|div q_i - ps + p_i|`` is measured; the loop stops when it is
+    below ``tolerance`` or has not fallen by 1% in ``patience`` checks. Returns ``u`` per label-node and
+    ``{"iterations", "residual"}``."""
+    node, size = graph.node, graph.band_size
+    count = np.asarray(graph.gather.sum(axis=1)).ravel().astype(np.float32)
+    costs = costs.astype(np.float32)
+    alpha = alpha.astype(np.float32)
+    ps = np.full(size, np.inf, np.float32)
+    np.minimum.at(ps, node, costs)  # the source saturates the cheapest sink (Yuan et al.)
+    p = ps[node].copy()
+    u = np.zeros_like(costs) if u0 is None else u0.astype(np.float32).copy()
+    q = np.zeros(graph.grad.shape[0], np.float32)
+    div = np.zeros_like(costs)
+    inv_cc, cc32, step = np.float32(1.0 / cc), np.float32(cc), np.float32(graph.step)
+    shift = np.float32(1.0 / cc) / count
+    best, stalled, error, iteration = np.inf, 0, np.inf, 0
+    for iteration in range(1, max_iterations + 1):
+        ps_node = ps[node]
+        scaled_u = u * inv_cc
+        work = div + p
+        work -= ps_node
+        work -= scaled_u
+        q += step * (graph.grad @ work)
+        norm = np.sqrt(graph.incident @ (q * q))
+        np.maximum(norm, np.float32(1e-12), out=norm)
+        np.divide(alpha, norm, out=norm)
+        np.minimum(norm, np.float32(1.0), out=norm)
+        q *= graph.edge_mean @ norm
+        div = graph.div @ q
+        np.subtract(ps_node, div, out=p)
+        p += scaled_u
+        np.minimum(p, costs, out=p)
+        work = p + div
+        work -= scaled_u
+        ps = graph.gather @ work
+        ps /= count
+        ps += shift
+        residual = div - ps[node]
+        residual += p
+        u -= cc32 * residual
+        if iteration % check_every == 0:
+            error = float(np.mean(np.abs(residual)))
+            if error < best * 0.99:
+                best, stalled = error, 0
+            else:
+                stalled += 1
+            if error < tolerance or stalled >= patience:
+                break
+    return u, {"iterations": iteration, "residual": error}
+
+
+# --- seeds and region of interest ---------------------------------------------------------------
+
+def seed_voxels(ct: sitk.Image, seeds: dict, ct_array: np.ndarray | None = None) -> dict[int, np.ndarray]:
+    """Voxel indices [z, y, x] of each label's seeds, after the checks of bad input: every label has
+    seeds, lies in 1-255 (uint8 output), and every seed is inside the image, not in air, and not in a
+    voxel another label also seeds."""
+    if not seeds:
+        raise InputError("seeds: no labels given")
+    array = sitk.GetArrayViewFromImage(ct) if ct_array is None else ct_array
+    points = {}
+    for label, group in seeds.items():
+        label = int(label)
+        group = np.asarray(group, float).reshape(-1, 3) if np.size(group) else np.zeros((0, 3))
+        if not 1 <= label <= 255:
+            raise InputError(f"seed label {label}: must be a fragment number in 1-255")
+        if len(group) == 0:
+            raise InputError(f"label {label} has no seed points")
+        points[label] = group
+    io.check_points_in_image(points, ct)
+    owner: dict[tuple, int] = {}
+    voxels = {}
+    for label, group in sorted(points.items()):
+        index = np.rint(physical_to_continuous_index(ct, group)).astype(int)
+        index = np.clip(index, 0, np.array(ct.GetSize()) - 1)
+        kji = index[:, ::-1]
+        for number, (point, voxel) in enumerate(zip(group, kji), start=1):
+            value = float(array[tuple(voxel)])
+            where = f"seed {number} of label {label} at LPS {np.round(point, 2).tolist()} mm"
+            if value < AIR_HU:
+                raise InputError(f"{where} is in air ({value:.0f} HU < {AIR_HU:.0f} HU)")
+            other = owner.setdefault(tuple(voxel), label)
+            if other != label:
+                raise InputError(f"{where} falls in the voxel {voxel[::-1].tolist()} that label {other} "
+                                 f"also seeds (one voxel, two labels)")
+        voxels[label] = np.unique(kji, axis=0)
+    return voxels
+
+
+def region_of_interest(ct_array: np.ndarray, threshold_hu: float, seeds_kji: dict, spacing,
+                       margin_mm: float = 6.0, reach_mm: float = 10.0) -> tuple:
+    """Bounding box (slices [z, y, x]) of the bone-like pieces (``HU > threshold_hu``, 26-connected) that
+    come within ``reach_mm`` of a seed, and of the seeds, widened by ``margin_mm``."""
+    spacing_zyx = np.asarray(spacing, float)[::-1]
+    candidate = sitk.GetImageFromArray((ct_array > threshold_hu).astype(np.uint8))
+    components = sitk.GetArrayFromImage(sitk.ConnectedComponent(candidate, True))
+    all_seeds = np.concatenate(list(seeds_kji.values()))
+    reach = np.ceil(reach_mm / spacing_zyx).astype(int)
+    chosen = set()
+    for voxel in all_seeds:
+        box = tuple(slice(max(v - r, 0), v + r + 1) for v, r in zip(voxel, reach))
+        chosen.update(int(c) for c in np.unique(components[box]) if c)
+    lower, upper = all_seeds.min(0), all_seeds.max(0)
+    boxes = ndimage.find_objects(components)
+    for c in chosen:
+        box = boxes[c - 1]
+        lower = np.minimum(lower, [s.start for s in box])
+        upper = np.maximum(upper, [s.stop - 1 for s in box])
+    pad = np.ceil(margin_mm / spacing_zyx).astype(int)
+    lower = np.maximum(lower - pad, 0)
+    upper = np.minimum(upper + pad + 1, ct_array.shape)
+    return tuple(slice(int(a), int(b)) for a, b in zip(lower, upper))
+
+
+def _face_neighbours(mask: np.ndarray) -> np.ndarray:
+    return ndimage.binary_dilation(mask, ndimage.generate_binary_structure(3, 1))
+
+
+def _bounding_box(mask: np.ndarray, pad) -> tuple | None:
+    index = np.argwhere(mask)
+    if len(index) == 0:
+        return None
+    pad = np.broadcast_to(np.asarray(pad, int), (3,))
+    lower = np.maximum(index.min(0) - pad, 0)
+    upper = np.minimum(index.max(0) + pad + 1, mask.shape)
+    return tuple(slice(int(a), int(b)) for a, b in zip(lower, upper))
+
+
+# --- post-processing ----------------------------------------------------------------------------
+
+def keep_seeded_components(labels: np.ndarray, seeds_kji: dict) -> np.ndarray:
+    """Each label keeps only its face-connected pieces that hold one of its seeds; an orphan piece goes to
+    the fragment it shares most faces with, or to background if it touches none (in place, returned)."""
+    faces = ndimage.generate_binary_structure(3, 1)
+    for _ in range(3):  # an orphan can touch another orphan; three passes settle every real case
+        changed = False
+        for label, voxels in seeds_kji.items():
+            box = _bounding_box(labels == label, 1)
+            if box is None:
+                continue
+            pieces, count = ndimage.label(labels[box] == label, faces)
+            if count <= 1:
+                continue
+            local = voxels - [s.start for s in box]
+            inside = np.all((local >= 0) & (local < pieces.shape), axis=1)
+            seeded = set(pieces[tuple(local[inside].T)].tolist()) - {0}
+            for piece in set(range(1, count + 1)) - seeded:
+                orphan = pieces == piece
+                ring = labels[box][_face_neighbours(orphan) & ~orphan]
+                ring = ring[(ring != 0) & (ring != label)]
+                labels[box][orphan] = np.bincount(ring).argmax() if len(ring) else 0
+                changed = True
+        if not changed:
+            break
+    return labels
+
+
+def fill_cavities(labels: np.ndarray, values, spacing=None, closing_mm: float = 0.0) -> np.ndarray:
+    """Fill the background cavities each label encloses (marrow darker than soft tissue), in place; with
+    ``closing_mm``, also the background pits and channels narrower than that (a morphological closing of
+    the label by a ball of that radius, taking background voxels only)."""
+    for label in values:
+        radius = [0, 0, 0] if not closing_mm else \
+            [max(1, int(round(closing_mm / h))) for h in np.asarray(spacing, float)[::-1]]
+        box = _bounding_box(labels == label, np.array(radius) + 1)
+        if box is None:
+            continue
+        region = labels[box]
+        mask = region == label
+        if closing_mm:
+            ball = np.ones([2 * r + 1 for r in radius], bool)
+            grid = np.indices(ball.shape) - np.array(radius)[:, None, None, None]
+            ball = np.sum((grid / np.maximum(np.array(radius), 1)[:, None, None, None]) ** 2, axis=0) <= 1.0
+            mask = ndimage.binary_closing(mask, ball) | mask
+        filled = ndimage.binary_fill_holes(mask)
+        region[filled & (region == 0)] = label
+    return labels
+
+
+# --- the CMF segmentation -----------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class CMFParameters:
+    """Options of ``segment(..., method="cmf")`` (lengths in mm)."""
+    beta: float = 0.5                  # weight of the seed distance D2 (Eq. 1)
+    gamma: float = 3.0                 # weight of the regulariser (Eq. 1)
+    data_weight: float = 16.0          # per mm: region costs per mm^3 against gamma * g per mm^2
+    gradient_sigma_mm: float = 1.0     # Gaussian of the CT gradients
+    gradient_scale: float = 100.0      # s of Eq. (2), HU/mm: g = 1 + exp(-|grad I| / s)
+    distance_gradient_scale: float = 15.0  # s_w, HU/mm: the geodesic's local cost exp(|grad I_w| / s_w)
+    distance_scale_mm: float = 20.0    # L in D2 = 1 - exp(-T / L)
+    distance_window_sd: float = 2.0    # I_w clipped at trabecular mean + this many trabecular SD
+    contest_margin_mm: float = np.inf  # a fragment competes where its T is within this of the nearest's
+    max_edge: float = 8.0              # cap of the geodesic's exponent (local cost <= e^8)
+    partial_volume_occupancy: float | None = 0.5  # bone fraction a surface voxel needs (None: off)
+    partial_volume_cortex_sd: float = 1.0  # ... beside cortex denser than cortical mean - this many SD
+    coarse_mm: float = 2.0             # voxel size of the coarse level (one level if the CT is coarser)
+    fine_margin: float | None = None   # fine level: voxels whose best label wins by more are not solved
+    fragment_band: int = 2             # fine level: fragments compete this many coarse voxels into bone
+    fine_geodesic: bool = False        # D2 at the fine level from its own fast marching (else coarse T)
+    fine_iterations: int = 60          # fine level: at most this many iterations (it starts close)
+    roi_margin_mm: float = 6.0
+    cc: float = 0.3                    # augmented Lagrangian step (Yuan et al.)
+    max_iterations: int = 300
+    tolerance: float = 1e-4
+    fill_cavities: bool = True
+    closing_mm: float = 0.0            # ... and pits narrower than this (0: enclosed cavities only)
+    adapt_intensity: bool = True       # re-estimate the trabecular HU around the seeds (adapt_to_seeds)
+    intensity_model: str | None = None  # path of another bone_intensity_model.json
+
+
+def partial_volume_probability(ct: np.ndarray, probability: np.ndarray, tissue_hu: float,
+                               occupancy: float | None, cortex_hu: float = 0.0) -> np.ndarray:
+    """D1 at the bone surface: a voxel beside soft tissue and beside dense cortex (brighter than
+    ``cortex_hu``) counts as bone only if its HU says it is at least ``occupancy`` bone between the tissue
+    (``tissue_hu``) and the brightest voxel around it (3 x 3 x 3) - its centre then lies inside the bone,
+    and the halo that blurring spreads around the cortex is not bone. Elsewhere ``probability`` is kept."""
+    if not occupancy:
+        return probability
+    brightest = ndimage.maximum_filter(ct, size=3)
+    halo = (ndimage.minimum_filter(ct, size=3) < tissue_hu + 50.0) & (brightest > cortex_hu)
+    fraction = (ct - tissue_hu) / np.maximum(brightest - tissue_hu, 1.0)
+    step = 1.0 / (1.0 + np.exp(-(np.clip(fraction, -1, 2) - occupancy) / 0.05))
+    return np.where(halo, np.minimum(probability, step), probability).astype(np.float32)
+
+
+def _block_mean(array: np.ndarray, factors) -> np.ndarray:
+    """Mean over blocks of ``factors`` voxels (z, y, x); the array is padded by edge values to a multiple."""
+    pad = [(0, (-n) % f) for n, f in zip(array.shape, factors)]
+    padded = np.pad(array, pad, mode="edge")
+    shape = []
+    for n, f in zip(padded.shape, factors):
+        shape += [n // f, f]
+    return padded.reshape(shape).mean(axis=(1, 3, 5), dtype=np.float32)
+
+
+def _block_repeat(array: np.ndarray, factors, shape) -> np.ndarray:
+    """Each coarse voxel copied to its block of fine voxels, cropped to ``shape`` (inverse of _block_mean)."""
+    for axis, f in enumerate(factors):
+        array = np.repeat(array, f, axis=axis)
+    return array[:shape[0], :shape[1], :shape[2]]
+
+
+def seed_distances(ct: np.ndarray, spacing, seeds_kji: dict, probability: np.ndarray, model: IntensityModel,
+                   params: CMFParameters, stop: float = np.inf) -> np.ndarray:
+    """Geodesic arrival times T_n (mm-equivalent) from each label's seeds, [label, z, y, x].
+
+    The front moves within the bone-like voxels (``probability`` >= 0.1, one-voxel holes closed) with
+    local cost ``exp(|grad I_w| / s_w)``, ``I_w`` the CT clipped to [tissue mean, trabecular mean +
+    ``distance_window_sd`` SD] HU of the intensity model: transitions between soft tissue and bone
+    (gaps, fracture lines) and onto the dense ridge of a contact are dear, the cortex / trabecular
+    transition inside a bone costs little. If a seed lies above that window (a click on dense cortex,
+    which its front could not leave cheaply), the window stops at the trabecular mean instead. ``inf``
+    where the front does not reach (or beyond ``stop``)."""
+    low = model.soft_tissue[1]
+    high = model.trabecular[1] + params.distance_window_sd * model.trabecular[2]
+    seed_hu = np.concatenate([ct[tuple(v.T)] for v in seeds_kji.values()])
+    if np.any(seed_hu > high):  # a seed on the dense ridge could not leave it: the plain window
+        high = model.trabecular[1]
+    windowed = np.clip(ct, low, high)
+    gradient = gradient_magnitude(windowed, spacing, max(params.gradient_sigma_mm, 0.5 * max(spacing)))
+    domain = ndimage.binary_closing(probability >= 0.1, np.ones((3, 3, 3), bool), border_value=0)
+    domain |= probability >= 0.1
+    for voxels in seeds_kji.values():
+        domain[tuple(voxels.T)] = True
+    exponent = np.minimum(gradient / np.float32(params.distance_gradient_scale), np.float32(params.max_edge))
+    speed = np.where(domain, np.exp(-exponent), 0).astype(np.float32)
+    return np.stack([geodesic_distance(speed, spacing, voxels, stop) for voxels in seeds_kji.values()])
+
+
+def seed_costs(arrival: np.ndarray, params: CMFParameters) -> np.ndarray:
+    """beta * D2n = beta * (1 - exp(-T_n / L)): ~0 near the seeds, beta far from them or unreachable."""
+    return (params.beta * (1.0 - np.exp(-arrival / np.float32(params.distance_scale_mm)))).astype(np.float32)
+
+
+def solve_band(free: np.ndarray, fixed: np.ndarray, candidates, costs, g: np.ndarray, spacing,
+               params: CMFParameters) -> tuple[np.ndarray, dict]:
+    """Continuous max-flow over the ``free`` voxels; label indices [z, y, x] (0 = background).
+
+    ``fixed``: the labelling elsewhere (and the start); ``candidates(flat)`` and ``costs(flat)`` give
+    [label index, voxel] booleans / costs at flat voxel indices. Each label is solved where it is a
+    candidate; its neighbours outside (fixed voxels, or free ones where it is no candidate) enter through
+    the regulariser as known values (:func:`band_graph`)."""
+    shape = fixed.shape
+    band_flat = np.flatnonzero(free)
+    if len(band_flat) == 0:
+        return fixed.copy(), {"free_voxels": 0, "label_nodes": 0, "iterations": 0, "residual": 0.0}
+    band_candidates = candidates(band_flat)
+    graph = band_graph(band_flat, list(band_candidates), shape, spacing, known=fixed)
+    alpha = (params.gamma / params.data_weight * g.ravel()[band_flat[graph.node]]).astype(np.float32)
+    node_costs = costs(band_flat)[graph.label_index, graph.node] + alpha * graph.boundary
+    u0 = (fixed.ravel()[band_flat[graph.node]] == graph.label_index).astype(np.float32)
+    u, info = continuous_max_flow(graph, node_costs, alpha, u0, params.cc, params.max_iterations,
+                                  params.tolerance)
+    membership = np.full((len(band_flat), len(band_candidates)), -np.inf, np.float32)
+    membership[graph.node, graph.label_index] = u
+    result = fixed.ravel().copy()
+    result[band_flat] = np.argmax(membership, axis=1)
+    info.update(free_voxels=int(len(band_flat)), label_nodes=int(len(graph.node)))
+    return result.reshape(shape), info
+
+
+def cmf_segment_array(ct: np.ndarray, spacing, seeds_kji: dict, model: IntensityModel,
+                      params: CMFParameters = CMFParameters(), timer: StageTimer | None = None) -> tuple:
+    """Label array of ``ct`` ([z, y, x] HU, spacing (x, y, z) mm) from seed voxels ``{label: (k, 3)}``.
+
+    Coarse to fine. On a grid of about ``coarse_mm`` the geodesic distances are computed and the
+    N-label problem is solved wherever labels compete: every fragment whose T is within
+    ``contest_margin_mm`` of the nearest one, background next to the pointwise bone surface. At the
+    CT's resolution it is solved again within one coarse voxel of the coarse boundaries, at the voxels
+    whose best label does not win by ``fine_margin`` (the others take it), with the full-resolution D1
+    and g. Returns ``(labels uint8, info)``."""
+    timer = timer or StageTimer()
+    spacing = np.asarray(spacing, float)
+    values = np.array([0] + list(seeds_kji), np.uint8)
+    factors = [max(1, int(round(params.coarse_mm / h))) for h in spacing[::-1]]
+    two_levels = max(factors) > 1
+    table = bone_probability_table(model)
+    hard = hard_seeds(ct, seeds_kji, model)
+    with timer.stage("features"):
+        cortical = max(model.bone, key=lambda c: c[1])
+        probability = partial_volume_probability(ct, bone_probability(ct, table=table), model.soft_tissue[1],
+                                                 params.partial_volume_occupancy,
+                                                 cortical[1] - params.partial_volume_cortex_sd * cortical[2])
+        g = edge_weight(gradient_magnitude(ct, spacing, params.gradient_sigma_mm), params.gradient_scale)
+        if two_levels:
+            coarse_spacing = spacing * np.array(factors[::-1])
+            coarse_ct, coarse_probability, coarse_g = (_block_mean(a, factors) for a in (ct, probability, g))
+            coarse_seeds = {k: np.unique(v // factors, axis=0) for k, v in seeds_kji.items()}
+            coarse_hard = {k: np.unique(v // factors, axis=0).reshape(-1, 3) for k, v in hard.items()}
+        else:
+            coarse_spacing, coarse_ct, coarse_probability, coarse_g, coarse_seeds, coarse_hard = \
+                spacing, ct, probability, g, seeds_kji, hard
+    with timer.stage("geodesic"):
+        # at the coarse level for the competition over the whole bone; at the CT's resolution, where
+        # thin gaps show, up to where D2 has saturated, for the costs
+        arrival = seed_distances(coarse_ct, coarse_spacing, coarse_seeds, coarse_probability, model, params)
+        if two_levels and params.fine_geodesic:
+            fine_costs = seed_costs(seed_distances(ct, spacing, seeds_kji, probability, model, params,
+                                                   stop=4.0 * params.distance_scale_mm), params)
+            distance_costs = np.stack([_block_mean(c, factors) for c in fine_costs])
+        elif two_levels:
+            distance_costs = seed_costs(arrival, params)
+            fine_costs = None  # the coarse costs, looked up per fine voxel
+        else:
+            fine_costs = distance_costs = seed_costs(arrival, params)
+    with timer.stage("coarse max-flow" if two_levels else "max-flow"):
+        costs = np.concatenate([coarse_probability[None], distance_costs])
+        _hard_seeds(costs, coarse_hard)
+        # start from the pointwise labelling, ties (far from every seed) going to the nearest seed
+        nearest = np.where(np.isfinite(arrival), arrival, 1e30)
+        initial = np.argmin(costs + np.concatenate([np.zeros_like(costs[:1]), 1e-3 * nearest / (nearest + 1e3)]),
+                            axis=0).astype(np.uint8)
+        box = np.ones((3, 3, 3), bool)
+        candidates = np.empty(costs.shape, bool)
+        candidates[0] = ndimage.binary_dilation(initial == 0, box)
+        near_bone = ndimage.binary_dilation(initial > 0, box)
+        candidates[1:] = (np.isfinite(arrival) & near_bone
+                          & (arrival <= np.min(arrival, axis=0) + params.contest_margin_mm))
+        _seed_candidates(candidates, coarse_hard)
+        flat_costs, flat_candidates = costs.reshape(len(values), -1), candidates.reshape(len(values), -1)
+        coarse, info = solve_band(candidates.sum(0) >= 2, initial, lambda f: flat_candidates[:, f],
+                                  lambda f: flat_costs[:, f], coarse_g, coarse_spacing, params)
+        if two_levels:
+            info = {"coarse_" + k: v for k, v in info.items()}
+    if two_levels:
+        with timer.stage("fine max-flow"):
+            fine, fine_info = _refine(ct.shape, factors, coarse, fine_costs if fine_costs is not None
+                                      else distance_costs, probability, g, hard, spacing, params,
+                                      coarse_costs=fine_costs is None)
+            info.update(fine_info)
+    else:
+        fine = coarse
+    with timer.stage("labels"):
+        result = values[fine]
+        keep_seeded_components(result, seeds_kji)
+        if params.fill_cavities:
+            fill_cavities(result, seeds_kji, spacing, params.closing_mm)
+    return result, info
+
+
+def _refine(shape, factors, coarse: np.ndarray, distance_costs: np.ndarray, probability: np.ndarray,
+            g: np.ndarray, seeds_kji: dict, spacing, params: CMFParameters,
+            coarse_costs: bool = False) -> tuple[np.ndarray, dict]:
+    """The fine level of :func:`cmf_segment_array`: labels at the CT's resolution.
+
+    Candidates: each label within one coarse voxel of where the coarse level put it, a fragment also
+    within ``fragment_band`` coarse voxels inside the coarse bone (a fracture line is placed to within a
+    few mm on the coarse grid, the bone surface to within one voxel), and background wherever the CT
+    looks like soft tissue (P(bone) < 0.5: thin gaps the coarse grid could not see)."""
+    count = len(distance_costs) + 1
+    box = np.ones((3, 3, 3), bool)
+    coarse_candidates = np.stack([ndimage.binary_dilation(coarse == i, box) for i in range(count)])
+    inside = coarse > 0
+    for i in range(1, count):
+        wide = ndimage.binary_dilation(coarse == i, box, iterations=params.fragment_band)
+        coarse_candidates[i] |= wide & inside
+    contested = _block_repeat(coarse_candidates.sum(0) >= 2, factors, shape)
+    # soft tissue that the coarse grid blurred into bone (a thin gap between fragments) may be background
+    tissue_like = probability < 0.5
+    contested |= tissue_like & (_block_repeat(coarse, factors, shape) > 0)
+    coarse_shape = coarse.shape
+
+    def to_coarse(flat):
+        kji = np.unravel_index(flat, shape)
+        return np.ravel_multi_index(tuple(k // f for k, f in zip(kji, factors)), coarse_shape)
+
+    flat_candidates = coarse_candidates.reshape(count, -1)
+    flat_distance = distance_costs.reshape(count - 1, -1)
+    seed_flat = {i: np.ravel_multi_index(tuple(v.T), shape) for i, v in enumerate(seeds_kji.values(), start=1)
+                 if len(v)}
+
+    def candidates(flat):
+        result = flat_candidates[:, to_coarse(flat)]
+        result[0] |= tissue_like.ravel()[flat]
+        return result
+
+    def costs(flat):
+        result = np.empty((count, len(flat)), np.float32)
+        result[0] = probability.ravel()[flat]
+        result[1:] = flat_distance[:, to_coarse(flat) if coarse_costs else flat]
+        for i, where in seed_flat.items():  # seeds are hard constraints
+            hit = np.isin(flat, where)
+            result[:, hit] = BIG_COST
+            result[i, hit] = 0.0
+        return result
+
+    fixed = _block_repeat(coarse, factors, shape)
+    free = np.zeros(shape, bool)
+    flat = np.flatnonzero(contested)
+    if params.fine_margin is None:
+        free.ravel()[flat] = True
+    else:  # voxels whose best candidate wins clearly take it; the others are solved
+        local = np.where(candidates(flat), costs(flat), np.inf)
+        ordered = np.sort(local, axis=0)
+        clear = ordered[1] - ordered[0] > params.fine_margin
+        fixed.ravel()[flat[clear]] = np.argmin(local, axis=0).astype(fixed.dtype)[clear]
+        free.ravel()[flat[~clear]] = True
+    fine_params = dataclasses.replace(params, max_iterations=params.fine_iterations)
+    return solve_band(free, fixed, candidates, costs, g, spacing, fine_params)
+
+
+def hard_seeds(ct: np.ndarray, seeds_kji: dict, model: IntensityModel) -> dict:
+    """The seed voxels that are hard constraints: those denser than soft tissue (mean + 2 SD of the main
+    tissue component of the model). A click in soft tissue only starts a front, so a label seeded
+    nowhere in bone comes out empty instead of as a speck."""
+    _, mean, sd = model.soft_tissue
+    return {label: voxels[ct[tuple(voxels.T)] >= mean + 2.0 * sd] for label, voxels in seeds_kji.items()}
+
+
+def _hard_seeds(costs: np.ndarray, seeds_kji: dict) -> None:
+    for i, voxels in enumerate(seeds_kji.values(), start=1):
+        if len(voxels) == 0:
+            continue
+        where = tuple(voxels.T)
+        costs[:, where[0], where[1], where[2]] = BIG_COST
+        costs[i][where] = 0.0
+
+
+def _seed_candidates(candidates: np.ndarray, seeds_kji: dict) -> None:
+    for i, voxels in enumerate(seeds_kji.values(), start=1):
+        if len(voxels) == 0:
+            continue
+        candidates[:, voxels[:, 0], voxels[:, 1], voxels[:, 2]] = False
+        candidates[i][tuple(voxels.T)] = True
+
+
+# --- the region-grow baseline (Fornaro et al. 2010) ---------------------------------------------
+
+@dataclass(frozen=True)
+class RegionGrowParameters:
+    """Options of ``segment(..., method="region-grow")`` (lengths in mm)."""
+    seed_radius_mm: float = 3.0        # the trabecular threshold is learned in balls around the seeds
+    seed_sd: float = 2.5               # ... at mean - seed_sd * SD of the HU there
+    tissue_sd: float = 2.5             # ... but never below soft tissue mean + this many SD (model)
+    gamma: float = 3.0                 # weight of the cut against the distance term
+    data_weight: float = 16.0          # per mm, as for CMF
+    distance_scale_mm: float = 30.0    # distance-to-seed term T / (T + scale), T in bone (mm)
+    coarse_mm: float = 2.0             # the fragments are separated on this grid
+    roi_margin_mm: float = 6.0
+    cc: float = 0.3
+    max_iterations: int = 300
+    tolerance: float = 1e-4
+    intensity_model: str | None = None
+
+
+def otsu_threshold(values: np.ndarray, bins: int = 256) -> float:
+    """Otsu's threshold of a 1D sample (maximises the between-class variance)."""
+    counts, edges = np.histogram(values, bins=bins)
+    centers = 0.5 * (edges[1:] + edges[:-1])
+    weight = np.cumsum(counts).astype(float)
+    total = weight[-1]
+    mean = np.cumsum(counts * centers)
+    between = (mean[-1] * weight / total - mean) ** 2 / np.maximum(weight * (total - weight), 1e-12)
+    return float(centers[np.argmax(between)])
+
+
+def region_grow_array(ct: np.ndarray, spacing, seeds_kji: dict, model: IntensityModel,
+                      params: RegionGrowParameters = RegionGrowParameters(),
+                      timer: StageTimer | None = None) -> tuple:
+    """The multi-step baseline on a ROI array: (1) cortical bone by Otsu's threshold of the body's HU,
+    (2) trabecular bone grown from the cortex and the seeds through voxels above a threshold learned
+    around the seeds, cavities filled, (3) fragments separated by a multi-label min-cut on the bone from
+    the first seed of each label (edge weights from the CT gradient, a weak distance-to-seed term). Returns ``(labels uint8, info)``."""
+    timer = timer or StageTimer()
+    spacing = np.asarray(spacing, float)
+    values = np.array([0] + list(seeds_kji), np.uint8)
+    faces = ndimage.generate_binary_structure(3, 1)
+    with timer.stage("threshold"):
+        body = ct[ct > -200]
+        cortical_hu = otsu_threshold(body[body < 2000])
+        cortical = ct > cortical_hu
+        radius = np.ceil(params.seed_radius_mm / spacing[::-1]).astype(int)
+        around = []
+        for voxels in seeds_kji.values():
+            for v in voxels:
+                box = tuple(slice(max(c - r, 0), c + r + 1) for c, r in zip(v, radius))
+                around.append(ct[box].ravel())
+        around = np.concatenate(around)
+        _, tissue_mean, tissue_sd = model.soft_tissue
+        trabecular_hu = max(tissue_mean + params.tissue_sd * tissue_sd,
+                            float(around.mean() - params.seed_sd * around.std()))
+    with timer.stage("region growing"):
+        grown, _ = ndimage.label(ct > min(trabecular_hu, cortical_hu), faces)
+        start = set(np.unique(grown[cortical]).tolist()) | {int(grown[tuple(v)]) for vs in seeds_kji.values()
+                                                            for v in vs}
+        start.discard(0)
+        bone = np.isin(grown, sorted(start))
+        for voxels in hard_seeds(ct, seeds_kji, model).values():
+            bone[tuple(voxels.T)] = True
+        bone = ndimage.binary_fill_holes(bone)
+    with timer.stage("graph cut"):
+        # bone pieces holding one label's seeds are that fragment; the fragments of a piece holding
+        # several labels' seeds are separated by a min-cut on a coarse grid
+        pieces, _ = ndimage.label(bone, faces)
+        owners: dict[int, set] = {}
+        for label, voxels in seeds_kji.items():
+            for piece in pieces[tuple(voxels.T)]:
+                if piece:
+                    owners.setdefault(int(piece), set()).add(label)
+        fragments = np.zeros(ct.shape, np.uint8)
+        shared = [piece for piece, labels in owners.items() if len(labels) > 1]
+        index = {label: i for i, label in enumerate(values)}
+        for piece, labels in owners.items():
+            if len(labels) == 1:
+                fragments[pieces == piece] = index[next(iter(labels))]
+        info = {"iterations": 0}
+        if shared:
+            contested = np.isin(pieces, shared)
+            competing = set().union(*(owners[piece] for piece in shared))
+            cut, info = _graph_cut(ct, contested, {k: v for k, v in seeds_kji.items() if k in competing},
+                                   trabecular_hu, float(np.median(around)), spacing, params)
+            cut = np.array([index[k] for k in [0] + [k for k in seeds_kji if k in competing]], np.uint8)[cut]
+            fragments[contested] = cut[contested]
+    with timer.stage("labels"):
+        result = values[fragments]
+        keep_seeded_components(result, seeds_kji)
+    info.update(cortical_hu=cortical_hu, trabecular_hu=trabecular_hu, bone_voxels=int(bone.sum()))
+    return result, info
+
+
+def _graph_cut(ct: np.ndarray, bone: np.ndarray, seeds_kji: dict, low_hu: float, bone_hu: float, spacing,
+               params: RegionGrowParameters) -> tuple[np.ndarray, dict]:
+    """Label indices on ``bone`` from the first seed of each label: a multi-label min-cut on a grid of
+    ``coarse_mm`` whose edges are cheap through dark voxels (joint spaces, fracture gaps: HU near the
+    region-growing threshold ``low_hu``, dear at the seeds' typical ``bone_hu`` and above), with a weak
+    term of the distance to the seed within the bone, T / (T + scale)."""
+    factors = [max(1, int(round(params.coarse_mm / h))) for h in spacing[::-1]]
+    coarse_spacing = spacing * np.array(factors[::-1])
+    coarse_bone = _block_mean(bone.astype(np.float32), factors) >= 0.5
+    coarse_ct = _block_mean(ct, factors)
+    first = {k: (v[0] // factors)[None] for k, v in seeds_kji.items()}  # one seed per fragment
+    count = len(first) + 1
+    costs = np.zeros((count,) + coarse_bone.shape, np.float32)
+    speed = coarse_bone.astype(np.float32)
+    for i, voxels in enumerate(first.values(), start=1):
+        speed[tuple(voxels.T)] = 1.0
+        distance = geodesic_distance(speed, coarse_spacing, voxels)
+        distance = np.where(np.isfinite(distance), distance, 1e30)
+        costs[i] = distance / (distance + params.distance_scale_mm)
+    _hard_seeds(costs, first)
+    weight = (np.clip((coarse_ct - low_hu) / max(bone_hu - low_hu, 1.0), 0.01, 1.0) ** 3).astype(np.float32)
+    free = coarse_bone.copy()
+    for voxels in first.values():
+        free[tuple(voxels.T)] = False
+    initial = np.argmin(costs, axis=0).astype(np.uint8)
+    candidates = np.ones(costs.shape, bool)
+    candidates[0] = False
+    flat_costs, flat_candidates = costs.reshape(count, -1), candidates.reshape(count, -1)
+    cut_params = CMFParameters(gamma=params.gamma, data_weight=params.data_weight, cc=params.cc,
+                               max_iterations=params.max_iterations, tolerance=params.tolerance)
+    coarse, info = solve_band(free, initial, lambda f: flat_candidates[:, f], lambda f: flat_costs[:, f],
+                              weight, coarse_spacing, cut_params)
+    fine = _block_repeat(coarse, factors, ct.shape)
+    missing = bone & (fine == 0)
+    if missing.any():  # fine bone voxels of a coarse block outside the coarse bone: nearest fragment
+        nearest = ndimage.distance_transform_edt(fine == 0, sampling=spacing[::-1], return_distances=False,
+                                                 return_indices=True)
+        fine[missing] = fine[tuple(index[missing] for index in nearest)]
+    return fine, info
+
+
+# --- entry points -------------------------------------------------------------------------------
+
+@dataclass
+class SegmentationResult:
+    """``labels``: uint8 label map on the CT's grid (seed labels, 0 background); ``seconds``: wall-clock
+    time per stage; ``info``: region of interest, band size, solver iterations, voxels per label."""
+    labels: sitk.Image
+    seconds: dict
+    info: dict
+
+
+def _parameters(cls, options: dict):
+    try:
+        return cls(**options)
+    except TypeError as error:
+        names = ", ".join(f.name for f in cls.__dataclass_fields__.values())
+        raise InputError(f"segmentation options: {error} (known: {names})") from None
+
+
+def segment(ct: sitk.Image, seeds: dict, method: str = "cmf", **options) -> SegmentationResult:
+    """Segment every seeded fragment of ``ct`` (3D, HU) from ``seeds`` ``{label: (k, 3) LPS mm}``.
+
+    ``method``: ``"cmf"`` (continuous max-flow, :class:`CMFParameters` as ``options``) or
+    ``"region-grow"`` (the baseline, :class:`RegionGrowParameters`). Raises InputError on bad seeds
+    and when a label comes out empty."""
+    if method not in METHODS:
+        raise InputError(f"method {method!r}: unknown (choose from {', '.join(METHODS)})")
+    if ct.GetDimension() != 3:
+        raise InputError(f"CT: expected a 3D image, got {ct.GetDimension()}D")
+    if ct.GetNumberOfComponentsPerPixel() != 1:
+        raise InputError("CT: expected a scalar image (one value per voxel)")
+    params = _parameters(CMFParameters if method == "cmf" else RegionGrowParameters, options)
+    timer = StageTimer()
+    with timer.stage("input"):
+        array = sitk.GetArrayViewFromImage(ct)
+        seeds_kji = seed_voxels(ct, seeds, array)
+        model = load_intensity_model(params.intensity_model)
+        table = bone_probability_table(model)
+        threshold = float(HU_RANGE[0] + np.argmax(table > 0.5))
+        spacing = tuple(ct.GetSpacing())
+        roi = region_of_interest(array, threshold, seeds_kji, spacing, params.roi_margin_mm)
+        crop = np.asarray(array[roi], np.float32)
+        local = {label: voxels - [s.start for s in roi] for label, voxels in seeds_kji.items()}
+    if method == "cmf":
+        if params.adapt_intensity:
+            model = adapt_to_seeds(model, crop, local, spacing)
+        labels, info = cmf_segment_array(crop, spacing, local, model, params, timer)
+    else:
+        labels, info = region_grow_array(crop, spacing, local, model, params, timer)
+    with timer.stage("output"):
+        counts = {label: int(np.count_nonzero(labels == label)) for label in seeds_kji}
+        empty = [label for label, n in counts.items() if n == 0]
+        if empty:
+            raise InputError(f"label {empty[0]} came out empty (its seeds lie in no bone-like region); "
+                             f"nothing written")
+        full = np.zeros(array.shape, np.uint8)
+        full[roi] = labels
+        image = sitk.GetImageFromArray(full)
+        image.CopyInformation(ct)
+    info.update(method=method, roi=[[s.start, s.stop] for s in roi[::-1]], voxels=counts)
+    return SegmentationResult(image, dict(timer.seconds), info)
+
+
+def segment_files(ct_path, seeds_path, out_path, method: str = "cmf", overwrite: bool = False,
+                  **options) -> dict:
+    """Read a CT and its seeds, segment, and write the label map atomically (nothing on error).
+
+    Returns ``{"out", "method", "labels", "voxels", "volume_ml", "seconds", "info"}``."""
+    if not str(out_path).lower().endswith(io.IMAGE_SUFFIXES):
+        raise InputError(f"{out_path}: unsupported label map type (expected one of {', '.join(io.IMAGE_SUFFIXES)})")
+    io.check_output(out_path, overwrite)  # before the work, so a refused output costs nothing
+    ct = io.read_image(ct_path)
+    seeds = io.read_seeds(seeds_path)
+    result = segment(ct, seeds, method, **options)
+    io.write_image(out_path, result.labels, overwrite=overwrite)
+    voxel_ml = float(np.prod(ct.GetSpacing())) / 1000.0
+    return {"out": str(out_path), "method": method, "labels": sorted(result.info["voxels"]),
+            "voxels": result.info["voxels"],
+            "volume_ml": {k: round(v * voxel_ml, 3) for k, v in result.info["voxels"].items()},
+            "seconds": {k: round(v, 3) for k, v in result.seconds.items()}, "info": result.info}

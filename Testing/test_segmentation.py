@@ -1,0 +1,289 @@
+"""Fragment segmentation: CMF and the region-grow baseline on a small synthetic fracture, bad input,
+the connected-to-seed rule, the intensity model, the file interface, and one real fracture CT."""
+
+import json
+
+import numpy as np
+import pytest
+import SimpleITK as sitk
+from scipy import ndimage
+from scipy.spatial.transform import Rotation
+
+from conftest import REAL_CT_DIR, require_shared
+from fracture_reduction.logic import io, metrics
+from fracture_reduction.logic import segmentation as seg
+from fracture_reduction.logic.errors import InputError
+
+SPACING = (0.9, 1.0, 1.2)  # (x, y, z) mm: anisotropic on purpose
+
+
+def _phantom(spacing=SPACING, direction=None, seed=0):
+    """A fractured 'innominate' (a thick-walled slab cut in two by a 1.5 mm gap, the pieces touching
+    over a small patch) beside a 'sacrum' (an ellipsoid 3 mm away): cortex 1200-1400 HU over trabecular
+    bone 250-400 HU, muscle 40 HU, partial volume, 0.6 mm blur and 15 HU noise. Returns (ct, truth, seeds)
+    with seeds in LPS mm: two for the large fragment, one each for the others."""
+    rng = np.random.default_rng(seed)
+    shape = (40, 56, 76)  # z, y, x voxels
+    spacing_zyx = np.array(spacing)[::-1]
+    zyx = np.stack(np.meshgrid(*[(np.arange(n) - n / 2) * h for n, h in zip(shape, spacing_zyx)],
+                               indexing="ij"), -1)
+    z, y, x = zyx[..., 0], zyx[..., 1], zyx[..., 2]
+    # signed distances (mm, negative inside, approximate): a rounded slab and an ellipsoid, curved so
+    # that the voxel centres sample every depth below the surface as in real anatomy
+    slab_axes = np.array([20.0, 9.0, 12.0])
+    slab = (np.power(np.abs((x + 8) / slab_axes[0]) ** 4 + np.abs((y - 4) / slab_axes[1]) ** 4 +
+                     np.abs(z / slab_axes[2]) ** 4, 0.25) - 1.0) * slab_axes.min()
+    sacrum_axes = np.array([9.0, 8.0, 10.0])
+    radius = np.sqrt(((x - 24) / sacrum_axes[0]) ** 2 + ((y - 4) / sacrum_axes[1]) ** 2 +
+                     (z / sacrum_axes[2]) ** 2)
+    sacrum = (radius - 1.0) * sacrum_axes.min()
+    # the fracture: a slanted plane through the slab, a 1.5 mm gap except a contact patch
+    plane = (x + 10) * np.cos(0.3) + z * np.sin(0.3)
+    gap = (np.abs(plane) < 0.75) & ~((y > 8) & (z > 6))
+    truth = np.zeros(shape, np.uint8)
+    truth[(slab < 0) & (plane < 0) & ~gap] = 11
+    truth[(slab < 0) & (plane >= 0) & ~gap] = 12
+    truth[sacrum < 0] = 1
+    ct = np.full(shape, 40.0, np.float32)
+    for distance, cortical in ((slab, 1300.0), (sacrum, 1250.0)):
+        depth = -distance
+        trabecular = 320 + 60 * ndimage.gaussian_filter(rng.standard_normal(shape), 0.8) / 0.2
+        bone = np.where(depth < 1.8, cortical, np.clip(trabecular, 250, 400))
+        occupancy = np.clip(0.5 + depth / spacing_zyx.min(), 0, 1)
+        ct = ct + occupancy * (bone - ct)
+    ct[gap] = 40.0  # the gap is soft tissue; the cut faces show bare trabecular bone
+    ct = ndimage.gaussian_filter(ct, 0.6 / spacing_zyx) + rng.normal(0, 15, shape)
+    image = sitk.GetImageFromArray(np.round(ct).astype(np.int16))
+    image.SetSpacing(spacing)
+    image.SetOrigin((-35.0, 120.0, 410.0))
+    if direction is not None:
+        image.SetDirection(direction)
+    labels = sitk.GetImageFromArray(truth)
+    labels.CopyInformation(image)
+
+    def point(label, pick):
+        depth = ndimage.distance_transform_edt(truth == label, sampling=spacing_zyx)
+        kji = np.argwhere(depth >= 3.0)
+        chosen = kji[pick(kji)]
+        return np.array(image.TransformContinuousIndexToPhysicalPoint(chosen[::-1].astype(float).tolist()))
+
+    seeds = {11: np.array([point(11, lambda k: np.argmin(k[:, 2])), point(11, lambda k: len(k) // 2)]),
+             12: np.array([point(12, lambda k: np.argmax(k[:, 2]))]),
+             1: np.array([point(1, lambda k: len(k) // 2)])}
+    return image, labels, seeds
+
+
+@pytest.fixture(scope="module")
+def phantom():
+    return _phantom()
+
+
+@pytest.mark.parametrize("method, minimum", [("cmf", 0.92), ("region-grow", 0.75)])
+def test_methods_separate_touching_fragments(phantom, method, minimum):
+    ct, truth, seeds = phantom
+    result = seg.segment(ct, seeds, method)
+    assert result.labels.GetPixelID() == sitk.sitkUInt8
+    assert io.same_grid(result.labels, ct)
+    scores = metrics.evaluate(truth, result.labels)
+    dices = {label: f["dice"] for label, f in scores["fragments"].items()}
+    assert set(dices) == {1, 11, 12}
+    assert min(dices.values()) >= minimum, dices
+    assert set(result.seconds) >= {"input", "output"} and all(v >= 0 for v in result.seconds.values())
+
+
+def test_cmf_honours_oblique_direction():
+    direction = Rotation.from_rotvec([0.1, -0.3, 0.25]).as_matrix().ravel().tolist()
+    ct, truth, seeds = _phantom(direction=direction)
+    result = seg.segment(ct, seeds)
+    scores = metrics.evaluate(truth, result.labels)
+    assert scores["min_dice"] >= 0.92
+
+
+def test_every_label_is_connected_to_its_seeds(phantom):
+    ct, _, seeds = phantom
+    labels = sitk.GetArrayFromImage(seg.segment(ct, seeds).labels)
+    for label, points in seeds.items():
+        pieces, count = ndimage.label(labels == label, ndimage.generate_binary_structure(3, 1))
+        seeded = {pieces[tuple(v)] for v in seg.seed_voxels(ct, {label: points})[label]}
+        assert count >= 1 and set(range(1, count + 1)) <= seeded
+
+
+def test_keep_seeded_components_gives_orphans_to_the_fragment_they_touch():
+    labels = np.zeros((5, 5, 12), np.uint8)
+    labels[1:4, 1:4, 0:3] = 11      # seeded piece of 11
+    labels[1:4, 1:4, 5:7] = 11      # orphan piece of 11 touching 12
+    labels[1:4, 1:4, 7:10] = 12     # seeded 12
+    labels[1:4, 1:4, 11] = 12       # orphan of 12 touching nothing
+    seeds = {11: np.array([[2, 2, 1]]), 12: np.array([[2, 2, 8]])}
+    out = seg.keep_seeded_components(labels.copy(), seeds)
+    assert np.all(out[1:4, 1:4, 5:7] == 12)
+    assert np.all(out[1:4, 1:4, 11] == 0)
+    assert np.all(out[1:4, 1:4, 0:3] == 11)
+
+
+# --- bad input ----------------------------------------------------------------------------------
+
+def test_seed_outside_the_image_is_named(phantom):
+    ct, _, seeds = phantom
+    bad = {**seeds, 12: np.array([[500.0, 0.0, 0.0]])}
+    with pytest.raises(InputError, match=r"label 12 at LPS \[500.0, 0.0, 0.0\] mm lies outside the image"):
+        seg.segment(ct, bad)
+
+
+def test_seed_in_air_is_named():
+    ct, _, seeds = _phantom()
+    array = sitk.GetArrayFromImage(ct)
+    array[:, :, :3] = -1000  # air along one side
+    air = sitk.GetImageFromArray(array)
+    air.CopyInformation(ct)
+    point = np.array(air.TransformIndexToPhysicalPoint((1, 20, 20)))
+    with pytest.raises(InputError, match=r"seed 2 of label 11 at LPS .* is in air \(-1000 HU < -500 HU\)"):
+        seg.segment(air, {**seeds, 11: np.array([seeds[11][0], point])})
+
+
+def test_one_voxel_seeded_with_two_labels(phantom):
+    ct, _, seeds = phantom
+    near = seeds[11][0] + 0.1  # the same voxel
+    with pytest.raises(InputError, match="one voxel, two labels"):
+        seg.segment(ct, {**seeds, 12: near[None]})
+
+
+def test_label_without_seeds(phantom):
+    ct, _, seeds = phantom
+    with pytest.raises(InputError, match="label 12 has no seed points"):
+        seg.segment(ct, {**seeds, 12: np.zeros((0, 3))})
+
+
+@pytest.mark.parametrize("method", ["cmf", "region-grow"])
+def test_label_that_comes_out_empty_is_named_and_nothing_is_written(phantom, tmp_path, method):
+    ct, _, seeds = phantom
+    # a click in soft tissue, far from any bone: no fragment can grow from it
+    tissue = np.array(ct.TransformIndexToPhysicalPoint((70, 50, 36)))
+    bad = {**seeds, 13: tissue[None]}
+    with pytest.raises(InputError, match="label 13 came out empty"):
+        seg.segment(ct, bad, method)
+    ct_path, seeds_path, out = tmp_path / "ct.nii.gz", tmp_path / "seeds.mrk.json", tmp_path / "out.nii.gz"
+    io.write_image(ct_path, ct)
+    io.write_seeds(seeds_path, bad)
+    with pytest.raises(InputError, match="label 13 came out empty"):
+        seg.segment_files(ct_path, seeds_path, out, method=method)
+    assert not out.exists() and not list(tmp_path.glob(".out*"))
+
+
+def test_unknown_method_and_option(phantom):
+    ct, _, seeds = phantom
+    with pytest.raises(InputError, match="method 'watershed'"):
+        seg.segment(ct, seeds, "watershed")
+    with pytest.raises(InputError, match="segmentation options"):
+        seg.segment(ct, seeds, "cmf", no_such_option=1)
+
+
+# --- the file interface -------------------------------------------------------------------------
+
+def test_segment_files_writes_labels_and_a_summary(phantom, tmp_path):
+    ct, truth, seeds = phantom
+    io.write_image(tmp_path / "ct.nii.gz", ct)
+    io.write_seeds(tmp_path / "seeds.csv", seeds)
+    out = tmp_path / "labels.nii.gz"
+    summary = seg.segment_files(tmp_path / "ct.nii.gz", tmp_path / "seeds.csv", out)
+    assert summary["labels"] == [1, 11, 12]
+    assert set(summary["voxels"]) == {1, 11, 12} and all(v > 0 for v in summary["voxels"].values())
+    assert "max-flow" in " ".join(summary["seconds"])
+    json.dumps(summary)  # the CLI may print it
+    written = io.read_image(out)
+    assert io.same_grid(written, ct)
+    assert metrics.evaluate(truth, written)["min_dice"] >= 0.92
+    with pytest.raises(InputError, match="already exists"):
+        seg.segment_files(tmp_path / "ct.nii.gz", tmp_path / "seeds.csv", out)
+    seg.segment_files(tmp_path / "ct.nii.gz", tmp_path / "seeds.csv", out, method="region-grow", overwrite=True)
+
+
+# --- the intensity model ------------------------------------------------------------------------
+
+def test_shipped_intensity_model_is_a_bone_posterior():
+    model = seg.load_intensity_model()
+    (w_t, m_t, _), (w_c, m_c, _) = model.bone
+    assert 150 < m_t < 500 < m_c < 1600 and abs(w_t + w_c - 1) < 1e-6
+    table = seg.bone_probability_table(model)
+    assert np.all(np.diff(table) >= 0)  # non-decreasing in HU
+    p = seg.bone_probability(np.array([-1000.0, 0.0, 40.0, 350.0, 1300.0, 3000.0]), model)
+    assert p[0] == 0 and p[1] < 0.01 and p[2] < 0.05 and p[3] > 0.5 and p[4] > 0.95 and p[5] == pytest.approx(1.0)
+
+
+def test_fit_gaussian_mixture_recovers_two_components():
+    rng = np.random.default_rng(3)
+    values = np.concatenate([rng.normal(300, 60, 40000), rng.normal(1100, 150, 20000)])
+    (w1, m1, s1), (w2, m2, s2) = seg.fit_gaussian_mixture(values, [250, 900], [100, 100])
+    assert w1 == pytest.approx(2 / 3, abs=0.01) and w2 == pytest.approx(1 / 3, abs=0.01)
+    assert m1 == pytest.approx(300, abs=3) and m2 == pytest.approx(1100, abs=5)
+    assert s1 == pytest.approx(60, abs=3) and s2 == pytest.approx(150, abs=5)
+
+
+def test_intensity_samples_of_a_subject(phantom):
+    ct, truth, _ = phantom
+    labels = np.where(sitk.GetArrayFromImage(truth) > 0, 2, 0)
+    bone, tissue, prior = seg.intensity_samples(labels, sitk.GetArrayFromImage(ct), ct.GetSpacing(), 3.0)
+    assert len(bone) == np.count_nonzero(labels) and 0.2 < prior < 0.8
+    assert np.median(bone) > 300 and np.median(tissue) < 200
+
+
+# --- a real fracture CT -------------------------------------------------------------------------
+
+def test_real_fractured_innominate():
+    """Case 001 of ../shared: the left innominate's two fragments where they meet (a box 25 mm around
+    the fracture), on a soft-tissue background (0-60 HU and noise); one seed deep in each. The full
+    cases are measured by benchmarks/bench_segmentation.py."""
+    folder = require_shared(REAL_CT_DIR / "001")
+    ct = sitk.ReadImage(str(folder / "001_LI.nii.gz"), sitk.sitkFloat32)
+    mask = sitk.GetArrayFromImage(sitk.ReadImage(str(folder / "001_LI_mask.nii.gz")))
+    spacing_zyx = np.array(ct.GetSpacing())[::-1]
+    # the fracture: voxels of one fragment next to the other
+    small = ndimage.find_objects((mask == 3).astype(np.uint8))[0]
+    near = ndimage.binary_dilation(mask[small] == 3, iterations=2) & (mask[small] == 1)
+    centre = np.argwhere(near).mean(0) + [s.start for s in small]
+    reach = np.ceil(25.0 / spacing_zyx).astype(int)
+    box = tuple(slice(max(int(c) - r, 0), int(c) + r) for c, r in zip(centre, reach))
+    array = sitk.GetArrayFromImage(ct)[box]
+    truth = mask[box]
+    rng = np.random.default_rng(0)
+    background = 30 + 30 * np.tanh(ndimage.gaussian_filter(rng.standard_normal(truth.shape), 8) * 20)
+    array = np.where(truth > 0, array, background + rng.normal(0, 10, truth.shape)).astype(np.float32)
+    image = sitk.GetImageFromArray(array)
+    image.SetSpacing(ct.GetSpacing())
+    image.SetDirection(ct.GetDirection())
+    image.SetOrigin(ct.TransformIndexToPhysicalPoint([int(s.start) for s in box[::-1]]))
+    seeds = {}
+    for value, label in ((1, 11), (3, 12)):  # the box's faces count as outside (a click is in view)
+        depth = ndimage.distance_transform_edt(np.pad(truth == value, 1), sampling=spacing_zyx)[1:-1, 1:-1, 1:-1]
+        deepest = np.unravel_index(np.argmax(depth), depth.shape)
+        seeds[label] = np.array([image.TransformIndexToPhysicalPoint([int(i) for i in deepest[::-1]])])
+    labels = sitk.GetArrayFromImage(seg.segment(image, seeds).labels)
+    for value, label in ((1, 11), (3, 12)):
+        assert metrics.dice(truth == value, labels == label) >= 0.85, label
+
+
+# --- the geodesic term --------------------------------------------------------------------------
+
+def _ridge_block():
+    """Two blocks of trabecular bone (320 HU) pressed together over a dense ridge (900 HU, 3 voxels
+    thick) in muscle (40 HU), 1 mm voxels; returns (ct [z, y, x], seeds in the left block, on the ridge)."""
+    ct = np.full((20, 20, 40), 40.0, np.float32)
+    ct[4:16, 4:16, 4:36] = 320.0
+    ct[4:16, 4:16, 19:22] = 900.0
+    ct = ndimage.gaussian_filter(ct, 0.6)
+    return ct, {1: np.array([[10, 10, 8]])}, {1: np.array([[10, 10, 20]])}
+
+
+def test_geodesic_pays_for_climbing_a_contact_ridge_unless_the_seed_is_on_it():
+    ct, left, on_ridge = _ridge_block()
+    model = seg.load_intensity_model()
+    probability = seg.bone_probability(ct, model)
+    far = (10, 10, 32)  # in the right block
+
+    def arrival(seeds, window_sd):
+        params = seg.CMFParameters(distance_window_sd=window_sd)
+        return seg.seed_distances(ct, (1.0, 1.0, 1.0), seeds, probability, model, params)[0][far]
+
+    plain, contact = arrival(left, 0.0), arrival(left, 2.0)
+    assert plain < 40 and contact > 3 * plain  # the ridge is invisible to the plain window only
+    assert arrival(on_ridge, 2.0) == pytest.approx(arrival(on_ridge, 0.0))  # a seed on the ridge: fallback
