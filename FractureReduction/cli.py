@@ -16,17 +16,6 @@ from fracture_reduction.logic.errors import InputError
 PROG = "fracture-reduction"
 
 
-class StageNotBuilt(Exception):
-    """A subcommand whose stage is not in this version yet."""
-
-
-def _not_built(stage: str, issue: int):
-    def run(args) -> int:
-        raise StageNotBuilt(f"the {stage} stage is not built in this version yet (tracked in issue {issue})")
-    return run
-
-
-# Subcommands: name -> (help, function adding arguments, runner). Stages land here one by one.
 def _add_common_output(parser, what="output"):
     parser.add_argument("--out", required=True, help=f"{what} path")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing output")
@@ -40,17 +29,28 @@ def _setup_segment(parser):
 
 
 def _setup_atlas(parser):
-    sub = parser.add_subparsers(dest="atlas_command", required=True, metavar="{generate,build}")
+    sub = parser.add_subparsers(dest="atlas_command", required=True, metavar="{generate,import,index,build}")
     generate = sub.add_parser("generate", help="generate the built-in synthetic atlas")
     generate.add_argument("--subjects", type=int, default=40)
     generate.add_argument("--seed", type=int, default=0)
     generate.add_argument("--spacing", type=float, default=1.0, help="voxel size, mm (default 1.0)")
     generate.add_argument("--no-ct", action="store_true", help="label maps only")
     _add_common_output(generate, "atlas folder")
+    imported = sub.add_parser("import", help="an atlas from TotalSegmentator outputs (hip_left, hip_right, sacrum)")
+    imported.add_argument("subjects", nargs="+", help="one TotalSegmentator output folder per subject")
+    imported.add_argument("--names", nargs="*", help="subject names (default: the folder names)")
+    _add_common_output(imported, "atlas folder")
+    index = sub.add_parser("index", help="make a folder of CTPelvic1K label maps an atlas (writes atlas.json)")
+    index.add_argument("folder")
+    index.add_argument("--pattern", default="*_labels.nii.gz", help="label map file pattern")
+    index.add_argument("--overwrite", action="store_true", help="replace an existing atlas.json")
     build = sub.add_parser("build", help="build the adaptive template (SSM + SPM) from an atlas")
-    build.add_argument("atlas_dir")
-    build.add_argument("--exclude", type=int, nargs="*", default=[])
-    _add_common_output(build, "template")
+    build.add_argument("atlas_dir", help="atlas folder (labels per subject, see README), or 'builtin'")
+    build.add_argument("--exclude", type=int, nargs="*", default=[], metavar="K",
+                       help="atlas positions to leave out (leave-one-out)")
+    build.add_argument("--spacing", type=float, default=2.0, help="working voxel size, mm (default 2.0)")
+    build.add_argument("--workers", type=int, help="registration processes (default: one per core, at most 4)")
+    _add_common_output(build, "template folder")
 
 
 def _setup_simulate(parser):
@@ -77,8 +77,10 @@ def run_simulate(args) -> int:
 
 def _setup_plan(parser):
     parser.add_argument("labels", help="fragment label map (PENGWIN convention)")
-    parser.add_argument("--template", required=True)
+    parser.add_argument("--template", help="template folder (atlas build); not needed by --method mirror")
     parser.add_argument("--method", choices=["adaptive", "mirror"], default="adaptive")
+    parser.add_argument("--dislocated", nargs="+", metavar="BONE",
+                        help="dislocated bones (left_innominate, right_innominate); default: detected")
     _add_common_output(parser, "plan folder")
 
 
@@ -86,7 +88,8 @@ def _setup_register(parser):
     parser.add_argument("labels")
     parser.add_argument("--views", nargs="+", required=True, metavar="IMG GEOM",
                         help="one or two pairs: fluoroscopy image and its geometry JSON")
-    parser.add_argument("--plan")
+    parser.add_argument("--plan", help="plan folder: adds the guidance (the motion still to apply per fragment)")
+    parser.add_argument("--ct", help="the preoperative CT: DRRs weighted by bone density instead of binary")
     _add_common_output(parser, "registration folder")
 
 
@@ -113,10 +116,12 @@ def _setup_study(parser):
     parser.add_argument("--atlas", default="builtin")
     parser.add_argument("--categories", default="unilateral-2,unilateral-3,bilateral-2")
     parser.add_argument("--methods", default="adaptive,mirror")
-    parser.add_argument("--segmentation", default="cmf")
-    parser.add_argument("--subjects", type=int, nargs="*")
-    parser.add_argument("--scheduler")
-    parser.add_argument("--out", required=True)
+    parser.add_argument("--segmentation", default="cmf", help="comma-separated: cmf, region-grow, truth")
+    parser.add_argument("--subjects", type=int, nargs="*", metavar="K", help="atlas positions to hold out (default all)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--scheduler", help="address of a running Dask scheduler (default: a local cluster)")
+    parser.add_argument("--workers", type=int, help="local cluster workers (default: one per core)")
+    parser.add_argument("--out", required=True, help="study folder (an existing one is resumed)")
 
 
 def run_atlas(args) -> int:
@@ -126,49 +131,144 @@ def run_atlas(args) -> int:
                                 overwrite=args.overwrite, with_ct=not args.no_ct)
         print(f"atlas of {args.subjects} subjects written to {folder}")
         return 0
-    raise StageNotBuilt("the adaptive template (atlas build) is not built in this version yet (issue 5)")
-
-
-def run_demo(args) -> int:
-    """The workflow on built-in data: runs every stage built so far and names the ones still missing."""
-    import json
-    from pathlib import Path
+    if args.atlas_command == "import":
+        from fracture_reduction.logic.atlas_import import import_totalsegmentator
+        print(f"atlas written to {import_totalsegmentator(args.subjects, args.out, args.names, args.overwrite)}")
+        return 0
+    if args.atlas_command == "index":
+        from fracture_reduction.logic.atlas_import import index_label_maps
+        print(f"atlas index written to {index_label_maps(args.folder, args.pattern, args.overwrite)}")
+        return 0
     from fracture_reduction.logic.simulation.atlas import builtin_atlas
-    from fracture_reduction.logic.simulation.case import ViewSettings, simulate_case
-    from fracture_reduction.logic.timing import StageTimer
-    out = Path(args.out)
-    timer = StageTimer()
-    subjects, spacing, views = (6, 2.0, ViewSettings(shape=(256, 256), pixel_size_mm=1.2)) if args.quick \
-        else (40, 1.0, ViewSettings())
-    with timer.stage("atlas (built once, then cached)"):
-        atlas = builtin_atlas(subjects, 0, spacing)
-    with timer.stage("simulate a fractured case"):
-        case = simulate_case(atlas, args.subject, args.category, args.seed, out / "case", args.overwrite, views)
-    record = json.loads((case / "case.json").read_text())
-    print(f"{PROG} {__version__} demo: {args.category}, subject {args.subject}, seed {args.seed}")
-    print(f"{'fragment':>9} {'bone':<17} {'dislocated':<10} {'volume mL':>9}")
-    for fragment in record["fragments"]:
-        print(f"{fragment['label']:>9} {fragment['bone']:<17} {str(fragment['dislocated']):<10} "
-              f"{fragment['volume_ml']:>9.1f}")
-    for stage, seconds in timer.seconds.items():
-        print(f"{stage}: {seconds:.1f} s")
-    missing = [name for name, (_, _, runner) in SUBCOMMANDS.items()
-               if name not in ("demo", "study") and getattr(runner, "__name__", "") == "run"]
-    print(f"case written to {case}; stages not built yet: {', '.join(missing)}")
+    from fracture_reduction.logic.template import build_template
+    atlas = builtin_atlas() if args.atlas_dir == "builtin" else args.atlas_dir
+    folder = build_template(atlas, args.out, exclude=args.exclude, spacing_mm=args.spacing, overwrite=args.overwrite,
+                            workers=args.workers)
+    print(f"template written to {folder}")
     return 0
 
 
+def run_segment(args) -> int:
+    from fracture_reduction.logic.segmentation import segment_files
+    result = segment_files(args.ct, args.seeds, args.out, args.method, args.overwrite)
+    print(f"{len(result['labels'])} fragments ({', '.join(map(str, result['labels']))}) written to {result['out']} "
+          f"in {sum(result['seconds'].values()):.1f} s")
+    return 0
+
+
+def run_plan(args) -> int:
+    from fracture_reduction.logic.planning import plan_files
+    if args.method == "adaptive" and not args.template:
+        raise InputError("--template: the adaptive method needs a template (fracture-reduction atlas build)")
+    folder = plan_files(args.labels, args.template, args.out, method=args.method, overwrite=args.overwrite,
+                        dislocated=args.dislocated)
+    print(f"plan written to {folder}")
+    return 0
+
+
+def run_register(args) -> int:
+    from fracture_reduction.logic.registration import register_files
+    if len(args.views) not in (2, 4):
+        raise InputError(f"--views {' '.join(args.views)}: give one or two pairs IMAGE GEOMETRY.json")
+    views = list(zip(args.views[0::2], args.views[1::2]))
+    folder = register_files(args.labels, views, args.out, plan_dir=args.plan, ct_path=args.ct, overwrite=args.overwrite)
+    print(f"registration written to {folder}")
+    return 0
+
+
+def run_render(args) -> int:
+    from fracture_reduction.widgets.render import render_directory
+    for path in render_directory(args.directory, args.out, overwrite=args.overwrite):
+        print(path)
+    return 0
+
+
+def run_view(args) -> int:
+    from fracture_reduction.widgets.render import open_viewer
+    open_viewer(args.directory)
+    return 0
+
+
+def run_study(args) -> int:
+    from fracture_reduction.logic.study import run_study as study
+    folder = study(args.out, atlas=args.atlas, categories=args.categories, methods=args.methods,
+                   segmentations=args.segmentation, subjects=args.subjects, seed=args.seed, scheduler=args.scheduler,
+                   workers=args.workers)
+    print((folder / "summary.md").read_text())
+    return 0
+
+
+def run_demo(args) -> int:
+    """The whole workflow on built-in data, held out from the template: simulate, segment (CMF from the
+    simulated seeds), plan (adaptive), register two views of an intermediate reduction, guide, report."""
+    from pathlib import Path
+    from fracture_reduction.logic.simulation.atlas import builtin_atlas
+    from fracture_reduction.logic.simulation.case import ViewSettings, simulate_case
+    from fracture_reduction.logic.template import builtin_template
+    from fracture_reduction.logic.timing import StageTimer
+    from fracture_reduction.logic.workflow import run_case
+    from fracture_reduction.widgets.render import render_directory
+    out = Path(args.out)
+    if (out / "report.json").exists() and not args.overwrite:
+        raise InputError(f"{out}: holds a finished demo (use --overwrite to run it again)")
+    step = 0
+
+    def echo(message):
+        nonlocal step
+        if message.endswith("..."):
+            step += 1
+            message = f"[{step}/7] {message}"
+        print(message, flush=True)
+
+    timer = StageTimer(echo)
+    # --quick: the case on a 2 mm grid and coarse views; the template is the same held-out one.
+    subjects, spacing, views = (6, 2.0, ViewSettings(shape=(256, 256), pixel_size_mm=1.2)) if args.quick \
+        else (40, 1.0, ViewSettings())
+    print(f"{PROG} {__version__} demo: {args.category}, subject {args.subject}, seed {args.seed}")
+    with timer.stage("built-in atlas (generated once, then cached)"):
+        atlas = builtin_atlas(subjects, 0, spacing)
+    with timer.stage(f"template without subject {args.subject} (shipped, or built once and cached)"):
+        template = builtin_template(exclude=[args.subject])
+    with timer.stage("simulate a fractured case and its fluoroscopy"):
+        case = simulate_case(atlas, args.subject, args.category, args.seed, out / "case", overwrite=True, views=views)
+    report = run_case(case, out, template, "cmf", ("adaptive",), overwrite=True, echo=echo)
+    with timer.stage("renderings and the HTML report"):
+        render_directory(out, out, overwrite=True)
+    print_summary(report)
+    print(f"report: {out / 'report.html'} (figures in {out / 'report.json'})")
+    return 0
+
+
+def print_summary(report: dict) -> None:
+    """The demo's table: per fragment its segmentation, plan and registration error, and the guidance."""
+    rows = {f["label"]: {"dice": f["dice"], "hd": f["hausdorff_mm"]} for f in report["segmentation"]["fragments"]}
+    for f in report["planning"]["fragments"]:
+        rows.setdefault(f["label"], {}).update(bone=f["bone"], dislocated=f["dislocated"],
+                                               plan=f"{f['error_translation_mm']:.1f} / {f['error_rotation_deg']:.1f}")
+    for f in report.get("registration", {}).get("fragments", []):
+        rows.setdefault(f["label"], {})["reg"] = f"{f['error_translation_mm']:.1f} / {f['error_rotation_deg']:.2f}"
+    for f in report.get("guidance", {}).get("fragments", []):
+        rows.setdefault(f["label"], {})["guide"] = " ".join(f"{x:+.1f}" for x in f["translation_mm"]) + " mm, " + \
+            " ".join(f"{x:+.1f}" for x in f["rotation_deg"]) + " deg"
+    print(f"{'fragment':>8}  {'bone':<16} {'moved':<5} {'Dice':>5} {'HD mm':>6}  {'plan err mm/deg':>15}  "
+          f"{'3D-2D err mm/deg':>16}  still to do (LR AP SI)")
+    for label, r in sorted(rows.items()):
+        print(f"{label:>8}  {r.get('bone', ''):<16} {'yes' if r.get('dislocated') else 'no':<5} "
+              f"{r.get('dice', float('nan')):>5.3f} {r.get('hd', float('nan')):>6.1f}  {r.get('plan', '-'):>15}  "
+              f"{r.get('reg', '-'):>16}  {r.get('guide', '-')}")
+    print("seconds: " + ", ".join(f"{k} {v:.1f}" for k, v in report["seconds"].items()))
+
+
 SUBCOMMANDS = {
-    "segment": ("segment bone fragments from seed points", _setup_segment, _not_built("segmentation", 4)),
+    "segment": ("segment bone fragments from seed points", _setup_segment, run_segment),
     "atlas": ("generate the built-in atlas, or build an adaptive template", _setup_atlas, run_atlas),
     "simulate": ("simulate a fractured case with fluoroscopy views", _setup_simulate, run_simulate),
-    "plan": ("plan the reduction of a segmented fracture", _setup_plan, _not_built("planning", 6)),
-    "register": ("register fragments to fluoroscopy and compute guidance", _setup_register,
-                 _not_built("3D-2D registration", 7)),
-    "render": ("render plan and guidance images", _setup_render, _not_built("rendering", 8)),
-    "view": ("open an interactive 3D view", _setup_view, _not_built("interactive view", 8)),
+    "plan": ("plan the reduction of a segmented fracture", _setup_plan, run_plan),
+    "register": ("register fragments to fluoroscopy and compute guidance", _setup_register, run_register),
+    "render": ("render plan and guidance images", _setup_render, run_render),
+    "view": ("open an interactive 3D view", _setup_view, run_view),
     "demo": ("run the whole workflow on built-in data", _setup_demo, run_demo),
-    "study": ("run the leave-one-out simulation study", _setup_study, _not_built("study", 9)),
+    "study": ("run the leave-one-out simulation study", _setup_study, run_study),
 }
 
 
@@ -190,7 +290,7 @@ def main(argv=None) -> int:
                         format="%(asctime)s %(message)s", datefmt="%H:%M:%S", stream=sys.stderr)
     try:
         return SUBCOMMANDS[args.command][2](args)
-    except (InputError, StageNotBuilt) as error:
+    except InputError as error:
         print(f"{PROG} {args.command}: error: {error}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -1,22 +1,34 @@
 """Multi-body 3D-2D registration of fragments to fluoroscopy, and guidance relative to the plan.
 
 Source study section 3.3, Eqs. (9a-b):
-1. geometry: each view's C-arm pose is solved with the reference (undislocated) bodies, which stay
-   where the preoperative CT has them: a 6-DoF rigid search, then a 9-DoF refinement (source position,
-   detector position, detector rotation) of :meth:`CArmGeometry.perturbed`;
-2. bodies: every dislocated body's 6-DoF pose T_3D2D(n) (preoperative -> intraoperative) is solved
-   jointly over all views with that geometry.
-Both steps are CMA-ES (pycma) searches over a resolution pyramid, maximising gradient orientation (GO)
-between the fluoroscopy image and a DRR. A whole population's DRRs are made in one vectorised call by
-splatting the bodies' voxel samples onto the detector (:func:`splat_drrs`).
+1. geometry (9a): each view's C-arm pose is solved with the reference (undislocated) bodies, which stay
+   where the preoperative CT has them: per pyramid level a rigid motion of the C-arm (the bodies' best
+   rigid motion, inverted), optionally followed by a 9-DoF refinement (source position, detector
+   position, detector rotation: :meth:`CArmGeometry.perturbed`). The pixels around the fragments that
+   moved are left out of this step's mask;
+2. bodies (9b): the dislocated bodies' 6-DoF poses T_3D2D(n) (preoperative -> intraoperative) jointly
+   over all views at the first level, then each body on its own (largest first, the others held at
+   their current poses as DRR background) at the finer levels, where a small fragment would otherwise
+   weigh little in the joint score.
+Both steps are CMA-ES searches (:func:`optimise.cma_minimise`) over a resolution pyramid (``Level``:
+detector binning, sample spacing, population, sigma mm / deg, generations), maximising gradient
+orientation (GO) between the fluoroscopy image and a DRR. A whole population's DRRs are made in one
+vectorised call by splatting the bodies' weighted voxel samples onto the detector (:func:`splat_drrs`),
+on a region of interest around the optimised bodies only.
 
-Gradient orientation (after De Silva et al. 2016): with image gradients g_F of the fluoroscopy image
-and g_M of the DRR (both Gaussian-smoothed by ``smoothing_px``), a pixel counts when
-|g_F| > t_F and |g_M| > t_M, and contributes cos^2 of the angle between g_F and g_M (parallel and
-anti-parallel alike). GO = sum of contributions / number of pixels with |g_F| > t_F, in [0, 1].
-Thresholds: t_F is the ``fixed_percentile`` (default 75th) percentile of |g_F| over the detector, so the
-strongest quarter of the fluoroscopy edges is matched; t_M is ``moving_fraction`` (5%) of the largest
-|g_M| of the unmoved DRR, which drops the flat inside of the bone and the splatting ripple.
+Resolution: a splatted DRR is only as fine as its samples; its gradients show the sample grid
+(ripple) unless both images are smoothed by about half the projected sample spacing
+(:func:`smoothing_px`). That smoothing is what makes GO peak at the true pose.
+
+Gradient orientation (after De Silva et al. 2016): with Gaussian-derivative gradients g_F of the
+fluoroscopy image and g_M of the DRR (same sigma), a pixel of the mask counts when |g_M| > t_M and
+contributes cos(2 angle) between g_F and g_M: +1 for parallel or anti-parallel edges, 0 on average for
+unrelated ones, -1 for crossing ones (so a DRR with more edges does not score higher by chance).
+GO = sum of contributions / number of mask pixels, at most 1. Mask and thresholds: the mask holds the
+pixels within ``margin_mm`` of the optimised bodies' footprint (away from bodies of unknown pose) whose
+|g_F| exceeds the ``fixed_percentile`` (50th) percentile there: the bone edges those bodies can explain,
+not the skin line, the table or other bones; t_M is ``moving_fraction`` (5%) of the largest |g_M| of
+the starting DRR, which drops the flat inside of the bone.
 
 Matrices compose right to left (README): the guidance for fragment n with reference bone o is
 ``G(n) = T_3D2D(o) @ T(n) @ inverse(T_3D2D(n))``, the motion still to apply to the fragment at its
@@ -27,17 +39,22 @@ transforms act.
 from __future__ import annotations
 
 import logging
+import time
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 
 import numpy as np
 import SimpleITK as sitk
 from scipy import ndimage
 
+from fracture_reduction.logic import io
 from fracture_reduction.logic.errors import InputError
+from fracture_reduction.logic.geometry import (anatomical_terms, apply_transform, check_rigid, compose,
+                                                index_to_physical_matrix, invert, rigid_matrix, transform_error)
 from fracture_reduction.logic.optimise import cma_minimise
-from fracture_reduction.logic.geometry import (anatomical_terms, apply_transform, compose, invert, rigid_matrix,
-                                                transform_error, voxel_centers)
+from fracture_reduction.logic.planning import check_label_map
 from fracture_reduction.logic.projection import CArmGeometry, bin_pixels, hu_to_attenuation
+from fracture_reduction.logic.simulation.anatomy import SACRUM, bone_of_fragment, centroids
 from fracture_reduction.logic.timing import StageTimer
 
 log = logging.getLogger(__name__)
@@ -46,7 +63,8 @@ BONE_ATTENUATION = 0.04  # per mm, for binary (segmentation-only) DRRs: ~ cortic
 
 @dataclass(frozen=True)
 class Level:
-    """One pyramid level: detector binning, sample spacing in the bodies, CMA-ES settings."""
+    """One pyramid level: detector binning of the fluoroscopy image, spacing of the bodies' samples
+    (mm), and the CMA-ES population, initial step (mm, deg) and generation limit."""
     downsample: int
     sample_mm: float
     population: int
@@ -57,44 +75,95 @@ class Level:
 
 @dataclass(frozen=True)
 class RegistrationSettings:
-    levels: tuple = (Level(8, 3.0, 60, 4.0, 4.0, 80), Level(4, 1.5, 24, 1.0, 1.0, 40))
-    smoothing_px: float = 1.0
-    fixed_percentile: float = 75.0
+    """All knobs of :func:`register` (module doc). The first geometry level searches with the C-arm
+    placement uncertainty (``geometry_sigma_*``) instead of the level's sigma; ``margin_mm`` bounds how
+    far a body may have moved from its starting pose (it sizes the fixed-image mask around the bodies'
+    footprint); ``refine_geometry``: the level of the final 9-DoF geometry search (None: rigid C-arm
+    motion only); a fragment is ``reliable`` when its own final GO is at least ``reliable_go`` and not
+    below its starting GO, and its motion is inside 90% of the bound. The first ``joint_levels`` levels
+    solve all moving bodies jointly, the others each body on its own. Each body's motion from its
+    preoperative pose is confined to ``max_translation_mm`` / ``max_rotation_deg`` (a penalty outside;
+    the range of intraoperative motion), so a fragment cannot drift onto a look-alike pose far away. ``chunk``: candidates whose DRRs are held in memory at
+    once."""
+    levels: tuple = (Level(8, 3.0, 40, 4.0, 4.0, 30), Level(4, 2.0, 20, 1.0, 1.0, 30))
+    geometry_sigma_mm: float = 8.0
+    geometry_sigma_deg: float = 2.0
+    margin_mm: float = 15.0
+    fixed_percentile: float = 50.0
     moving_fraction: float = 0.05
-    geometry_sigma_mm: float = 10.0
-    geometry_sigma_deg: float = 3.0
-    refine_geometry: bool = True
+    refine_geometry: Level | None = None
+    reliable_go: float = 0.2
+    joint_levels: int = 0
+    max_translation_mm: float = 25.0
+    max_rotation_deg: float = 15.0
+    chunk: int = 25
     seed: int = 0
 
 
 @dataclass
 class Body:
-    """A rigid body: voxel samples (N, 3) LPS with attenuation-volume weights (N,), and its centroid."""
+    """A rigid body: weighted point samples (N, 3) LPS (attenuation above soft tissue x volume, (N,)),
+    and its centroid."""
     label: int
     points: np.ndarray
     weights: np.ndarray
     centroid: np.ndarray
 
 
+def _bounding_box(mask: np.ndarray) -> tuple:
+    """Slices of the smallest box holding every true voxel of a 3D mask."""
+    boxes = []
+    for axis in range(3):
+        present = np.flatnonzero(mask.any(axis=tuple(a for a in range(3) if a != axis)))
+        boxes.append(slice(int(present[0]), int(present[-1]) + 1))
+    return tuple(boxes)
+
+
 def sample_body(labels: sitk.Image, values, spacing_mm: float, ct: sitk.Image | None = None,
                 label: int | None = None) -> Body:
-    """Voxel samples of the union of label ``values``: blocks of about ``spacing_mm`` averaged into one
-    weighted point (attenuation x volume; from ``ct`` inside the body, or a constant bone value)."""
-    array = np.isin(sitk.GetArrayFromImage(labels), list(values))
-    if not array.any():
+    """Samples of the union of label ``values``: voxel blocks of about ``spacing_mm`` each become one
+    point at the block's density-weighted mean position, weighted by its attenuation x volume (the
+    CT's attenuation above soft tissue inside the body, or a constant bone value without a CT). The
+    mean position (not the block centre) keeps a partly filled block's point where its voxels are."""
+    inside = np.isin(sitk.GetArrayFromImage(labels), list(values))
+    if not inside.any():
         raise InputError(f"label(s) {sorted(values)}: no voxels in the label map")
-    mu = hu_to_attenuation(sitk.GetArrayFromImage(ct)) if ct is not None else BONE_ATTENUATION
-    density = sitk.GetImageFromArray((array * mu).astype(np.float32))
-    density.CopyInformation(labels)
-    factors = [max(1, int(round(spacing_mm / s))) for s in labels.GetSpacing()]
-    shrunk = sitk.BinShrink(density, factors)  # block means
-    values_array = sitk.GetArrayFromImage(shrunk)
-    keep = values_array > 0
-    points = voxel_centers(shrunk, keep)
-    weights = values_array[keep] * np.prod(shrunk.GetSpacing())
+    box = _bounding_box(inside)
+    inside = inside[box]
+    if ct is not None:
+        contrast = hu_to_attenuation(sitk.GetArrayFromImage(ct)[box]) - hu_to_attenuation(0.0)
+        density = np.where(inside, np.maximum(contrast, 0.1 * BONE_ATTENUATION), 0.0)
+    else:
+        density = inside * BONE_ATTENUATION
+    index = np.argwhere(inside)
+    weight = density[inside].astype(np.float64)
+    factors = np.array([max(1, int(round(spacing_mm / s))) for s in labels.GetSpacing()][::-1])  # (k, j, i)
+    blocks = index // factors
+    extent = blocks.max(axis=0) + 1
+    key = (blocks[:, 0] * extent[1] + blocks[:, 1]) * extent[2] + blocks[:, 2]
+    _, block = np.unique(key, return_inverse=True)
+    total = np.bincount(block, weight)
+    mean_kji = np.stack([np.bincount(block, weight * index[:, a]) for a in range(3)], axis=1) / total[:, None]
+    mean_kji += [s.start for s in box]
+    points = apply_transform(index_to_physical_matrix(labels), mean_kji[:, ::-1])
+    weights = total * np.prod(labels.GetSpacing())
     centroid = np.average(points, axis=0, weights=weights)
     return Body(label if label is not None else min(values), points.astype(np.float32),
                 weights.astype(np.float32), centroid)
+
+
+class Sampler:
+    """:func:`sample_body` of one label map (and CT) with memory: several steps sample the same bodies
+    at the same spacing. ``sampler(values, spacing_mm, label=None, weighted=True)``."""
+
+    def __init__(self, labels: sitk.Image, ct: sitk.Image | None = None):
+        self.labels, self.ct, self.cache = labels, ct, {}
+
+    def __call__(self, values, spacing_mm: float, label: int | None = None, weighted: bool = True) -> Body:
+        key = (tuple(sorted(values)), float(spacing_mm), label, weighted)
+        if key not in self.cache:
+            self.cache[key] = sample_body(self.labels, values, spacing_mm, self.ct if weighted else None, label)
+        return self.cache[key]
 
 
 def splat_drrs(bodies: list[Body], poses: np.ndarray, projection: np.ndarray, shape,
@@ -105,77 +174,162 @@ def splat_drrs(bodies: list[Body], poses: np.ndarray, projection: np.ndarray, sh
 
     A sample of attenuation-volume w at homogeneous depth w_h (1 on the detector) adds
     w / (w_h * pixel_size)^2: its attenuation spread over the pixel's back-projected area, so the
-    DRR approximates line integrals."""
+    DRR approximates line integrals. The image is as fine as the samples: smooth it by about half the
+    projected sample spacing (:func:`smoothing_px`) before taking gradients."""
     rows, cols = shape
     count = poses.shape[0]
     projection = np.broadcast_to(projection, (count, 3, 4))
-    image = np.zeros(count * rows * cols, np.float64)
+    # a one-pixel border around each image takes the corners that fall just outside, so the four
+    # bilinear corners of a sample are its index + (0, 1, width, width + 1), with no bounds test
+    width, height = cols + 2, rows + 2
+    offset = (np.arange(count, dtype=np.int64) * height * width)[:, None]
+    indices, weights = [], []
     for index, body in enumerate(bodies):
         # (K, 3, 4) @ pose (K, 4, 4) -> per-candidate projection of the body's points
-        combined = np.einsum("kij,kjl->kil", projection, poses[:, index])
-        h = np.einsum("nj,kij->kni", body.points, combined[:, :, :3]) + combined[:, None, :, 3]
-        depth = h[..., 2]
-        c, r = h[..., 0] / depth, h[..., 1] / depth
-        weight = body.weights[None, :] / (depth * pixel_size) ** 2
-        c0, r0 = np.floor(c), np.floor(r)
+        combined = np.einsum("kij,kjl->kil", projection, poses[:, index]).astype(np.float32)
+        h = np.einsum("nj,kij->kin", body.points, combined[:, :, :3]) + combined[:, :, 3, None]
+        c, r = h[:, 0] / h[:, 2], h[:, 1] / h[:, 2]
+        keep = (c >= -1) & (c < cols) & (r >= -1) & (r < rows)
+        weight = (body.weights[None, :] / (h[:, 2] * pixel_size) ** 2)[keep]
+        c, r = c[keep] + 1, r[keep] + 1
+        # float32 rounding can lift c + 1 to cols + 1 exactly: keep every corner inside the border
+        c0, r0 = np.minimum(np.floor(c), cols), np.minimum(np.floor(r), rows)
         fc, fr = c - c0, r - r0
-        c0, r0 = c0.astype(np.int64), r0.astype(np.int64)
-        offset = (np.arange(count, dtype=np.int64) * rows * cols)[:, None]
-        for dc, dr, share in ((0, 0, (1 - fc) * (1 - fr)), (1, 0, fc * (1 - fr)),
-                              (0, 1, (1 - fc) * fr), (1, 1, fc * fr)):
-            cc, rr = c0 + dc, r0 + dr
-            inside = (cc >= 0) & (cc < cols) & (rr >= 0) & (rr < rows)
-            image += np.bincount((offset + rr * cols + cc)[inside], (weight * share)[inside],
-                                 minlength=count * rows * cols)
+        first = np.broadcast_to(offset, keep.shape)[keep] + r0.astype(np.int64) * width + c0.astype(np.int64)
+        indices += [first, first + 1, first + width, first + width + 1]
+        weights += [weight * (1 - fc) * (1 - fr), weight * fc * (1 - fr), weight * (1 - fc) * fr, weight * fc * fr]
+    image = np.bincount(np.concatenate(indices), np.concatenate(weights), minlength=count * height * width)
+    image = image.reshape(count, height, width)[:, 1:-1, 1:-1]
     return image.reshape(count, rows, cols)
 
 
 def _gradients(images: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
     """Gaussian-derivative gradients (gx along columns, gy along rows) of (..., rows, cols) images."""
-    axes = images.ndim
-    smooth = [0.0] * (axes - 2) + [sigma, sigma]
-    gx = ndimage.gaussian_filter(images, smooth, order=[0] * (axes - 1) + [1])
-    gy = ndimage.gaussian_filter(images, smooth, order=[0] * (axes - 2) + [1, 0])
+    images = np.asarray(images, dtype=np.float32)
+    along_rows = ndimage.gaussian_filter1d(images, sigma, axis=-2, truncate=3.0)
+    along_cols = ndimage.gaussian_filter1d(images, sigma, axis=-1, truncate=3.0)
+    gx = ndimage.gaussian_filter1d(along_rows, sigma, axis=-1, order=1, truncate=3.0)
+    gy = ndimage.gaussian_filter1d(along_cols, sigma, axis=-2, order=1, truncate=3.0)
     return gx, gy
+
+
+def magnification(geometry: CArmGeometry, point) -> float:
+    """Source-detector distance over the source-``point`` depth: detector mm per mm at the point."""
+    depth = float((np.asarray(point) - geometry.source) @ geometry.detector_normal)
+    return geometry.source_to_detector_mm / depth
+
+
+def smoothing_px(sample_mm: float, geometry: CArmGeometry, point) -> float:
+    """Gaussian sigma (pixels of ``geometry``, the binned detector) for both images' gradients: half the
+    sample spacing projected from ``point`` (at least 1 px), which removes the splatting ripple of
+    :func:`splat_drrs` (its period is the sample spacing) and gives the fixed image the same resolution."""
+    return max(1.0, 0.5 * sample_mm * magnification(geometry, point) / geometry.pixel_size)
 
 
 @dataclass
 class FixedView:
-    """One fluoroscopy view at one pyramid level, prepared for GO: gradients and their mask."""
-    geometry: CArmGeometry
+    """One fluoroscopy view at one pyramid level, cropped to the region of interest (ROI) around the
+    optimised bodies: unit fixed gradients, the GO mask, the DRR of the bodies held still."""
+    geometry: CArmGeometry            # the binned detector (whole)
+    offset: tuple                     # (col, row) of the ROI's first pixel
+    shape: tuple                      # ROI (rows, cols)
+    sigma_px: float
     gx: np.ndarray
     gy: np.ndarray
     mask: np.ndarray
-    background: np.ndarray | None = None  # DRR of the bodies held fixed at this step
+    background: np.ndarray | None = None
     moving_threshold: float = 0.0
 
+    def projection(self, geometry: CArmGeometry | None = None) -> np.ndarray:
+        """The 3x4 projection of ``geometry`` (default: this view's) onto the ROI's pixels."""
+        shift = np.array([[1.0, 0.0, -self.offset[0]], [0.0, 1.0, -self.offset[1]], [0.0, 0.0, 1.0]])
+        return shift @ (geometry or self.geometry).projection_matrix
 
-def prepare_view(image: np.ndarray, geometry: CArmGeometry, level: Level, settings: RegistrationSettings) -> FixedView:
-    binned = bin_pixels(image, level.downsample)
+
+def _footprint(bodies: list[Body], poses: np.ndarray, geometry: CArmGeometry) -> np.ndarray:
+    """Boolean detector image of where ``bodies`` at ``poses`` (B, 4, 4) project (``geometry``'s pixels)."""
+    points = np.concatenate([apply_transform(p, b.points) for b, p in zip(bodies, poses)])
+    pixels = np.round(geometry.project(points)).astype(np.int64)
+    rows, cols = geometry.shape
+    inside = (pixels[:, 0] >= 0) & (pixels[:, 0] < cols) & (pixels[:, 1] >= 0) & (pixels[:, 1] < rows)
+    image = np.zeros(geometry.shape, bool)
+    image[pixels[inside, 1], pixels[inside, 0]] = True
+    return ndimage.binary_closing(image, iterations=2)
+
+
+def _near(mask: np.ndarray, distance_px: float) -> np.ndarray:
+    """Pixels within ``distance_px`` of a true pixel of ``mask``."""
+    return ndimage.distance_transform_edt(~mask) <= distance_px if mask.any() else mask
+
+
+def prepare_view(image: np.ndarray, geometry: CArmGeometry, level: Level, settings: RegistrationSettings,
+                 moving: list[Body], poses: np.ndarray, still: list[Body] = (), hidden: list[Body] = ()
+                 ) -> FixedView | None:
+    """Prepare one view for GO at one level (None if the ``moving`` bodies project outside this
+    detector): ``moving`` bodies start at ``poses`` (B, 4, 4) and are optimised; ``still`` bodies stay where they are (identity) and form the DRR background; ``hidden``
+    bodies are somewhere unknown near their CT pose, so the pixels around them are left out of the mask.
+
+    The mask (GO's denominator) holds the pixels within ``margin_mm`` of the moving bodies' footprint,
+    away from the hidden ones, whose fixed gradient magnitude is above the ``fixed_percentile``
+    percentile of that region: edges the moving bodies can explain, not the skin line or other bones."""
+    binned = bin_pixels(np.asarray(image, dtype=np.float64), level.downsample)
     coarse = geometry.downsampled(level.downsample)
-    gx, gy = _gradients(binned.astype(np.float64), settings.smoothing_px)
+    center = np.average([apply_transform(p, b.centroid)[0] for b, p in zip(moving, poses)], axis=0,
+                        weights=[b.weights.sum() for b in moving])
+    sigma = smoothing_px(level.sample_mm, coarse, center)
+    margin = settings.margin_mm * magnification(coarse, center) / coarse.pixel_size
+    region = _near(_footprint(moving, poses, coarse), margin)
+    if hidden:
+        away = ~_near(_footprint(hidden, np.tile(np.eye(4), (len(hidden), 1, 1)), coarse), margin)
+        if (region & away).sum() > 0.2 * region.sum():  # else the hidden bodies cover this view
+            region &= away
+    if not region.any():
+        return None
+    rows_any, cols_any = np.flatnonzero(region.any(axis=1)), np.flatnonzero(region.any(axis=0))
+    pad = int(np.ceil(3 * sigma))
+    r0, r1 = max(rows_any[0] - pad, 0), min(rows_any[-1] + pad + 1, coarse.shape[0])
+    c0, c1 = max(cols_any[0] - pad, 0), min(cols_any[-1] + pad + 1, coarse.shape[1])
+    gx, gy = _gradients(binned, sigma)
+    gx, gy, region = gx[r0:r1, c0:c1], gy[r0:r1, c0:c1], region[r0:r1, c0:c1]
     magnitude = np.hypot(gx, gy)
-    mask = magnitude > np.percentile(magnitude, settings.fixed_percentile)
-    return FixedView(coarse, gx / np.maximum(magnitude, 1e-12), gy / np.maximum(magnitude, 1e-12), mask)
+    mask = region & (magnitude > np.percentile(magnitude[region], settings.fixed_percentile))
+    view = FixedView(coarse, (c0, r0), (r1 - r0, c1 - c0), sigma, gx / np.maximum(magnitude, 1e-12),
+                     gy / np.maximum(magnitude, 1e-12), mask)
+    if still:
+        view.background = splat_drrs(list(still), np.tile(np.eye(4), (1, len(still), 1, 1)), view.projection(),
+                                     view.shape, coarse.pixel_size)[0]
+    drr = splat_drrs(moving, poses[None], view.projection(), view.shape, coarse.pixel_size)[0]
+    if view.background is not None:
+        drr = drr + view.background
+    gxm, gym = _gradients(drr, sigma)
+    view.moving_threshold = settings.moving_fraction * float(np.hypot(gxm, gym).max())
+    return view
 
 
-def gradient_orientation(view: FixedView, drrs: np.ndarray, smoothing_px: float) -> np.ndarray:
-    """GO similarity (K,) of DRRs (K, rows, cols) against a prepared fixed view (module doc)."""
-    gx, gy = _gradients(drrs, smoothing_px)
+def gradient_orientation(view: FixedView, drrs: np.ndarray) -> np.ndarray:
+    """GO similarity (K,) of DRRs (K, rows, cols) (on the view's ROI) against a prepared fixed view
+    (module doc)."""
+    gx, gy = _gradients(drrs, view.sigma_px)
+    gx, gy = gx[:, view.mask], gy[:, view.mask]
     magnitude2 = gx ** 2 + gy ** 2
-    dot = gx * view.gx + gy * view.gy
-    counted = view.mask & (magnitude2 > view.moving_threshold ** 2)
-    cos2 = np.where(counted, dot ** 2 / np.maximum(magnitude2, 1e-30), 0.0)
-    return cos2.sum(axis=(1, 2)) / max(int(view.mask.sum()), 1)
+    dot = gx * view.gx[view.mask] + gy * view.gy[view.mask]
+    # cos(2 angle) = 2 cos^2 - 1: +1 for parallel or anti-parallel edges, 0 on average for unrelated ones
+    cos2 = np.where(magnitude2 > view.moving_threshold ** 2, 2 * dot ** 2 / np.maximum(magnitude2, 1e-30) - 1, 0.0)
+    return cos2.sum(axis=1) / max(int(view.mask.sum()), 1)
 
 
-def _score(views: list[FixedView], bodies: list[Body], poses: np.ndarray, projections, smoothing: float) -> np.ndarray:
+def _score(views: list[FixedView], bodies: list[Body], poses: np.ndarray, projections, chunk: int) -> np.ndarray:
+    """Mean GO over ``views`` of candidates ``poses`` (K, B, 4, 4); ``projections``: per view (3, 4) or
+    (K, 3, 4). Candidates are rendered ``chunk`` at a time to bound memory."""
     score = np.zeros(poses.shape[0])
     for view, projection in zip(views, projections):
-        drrs = splat_drrs(bodies, poses, projection, view.geometry.shape, view.geometry.pixel_size)
-        if view.background is not None:
-            drrs += view.background[None]
-        score += gradient_orientation(view, drrs, smoothing)
+        projection = np.broadcast_to(projection, (poses.shape[0], 3, 4))
+        for start in range(0, poses.shape[0], chunk):
+            part = slice(start, start + chunk)
+            drrs = splat_drrs(bodies, poses[part], projection[part], view.shape, view.geometry.pixel_size)
+            if view.background is not None:
+                drrs += view.background[None]
+            score[part] += gradient_orientation(view, drrs)
     return score / len(views)
 
 
@@ -183,39 +337,52 @@ def _rigid_stds(count: int, sigma_mm: float, sigma_deg: float) -> list[float]:
     return ([sigma_mm] * 3 + [np.radians(sigma_deg)] * 3) * count
 
 
-def solve_rigid(views_fixed: list[FixedView], bodies: list[Body], initial: np.ndarray, level: Level,
-                settings: RegistrationSettings, sigma_mm: float, sigma_deg: float, seed: int):
-    """Jointly optimise the rigid poses of ``bodies`` (starting at ``initial`` (B, 4, 4)) for GO over
-    ``views_fixed``. Returns poses (B, 4, 4), final GO, starting GO."""
+def solve_rigid(views: list[FixedView], bodies: list[Body], initial: np.ndarray, level: Level,
+                settings: RegistrationSettings, sigma_mm: float, sigma_deg: float, seed: int, bound=None):
+    """Jointly optimise the rigid poses of ``bodies`` (starting at ``initial`` (B, 4, 4)), each a
+    rotation about its current centroid then a translation, for the mean GO over ``views``.
+    ``bound`` (mm, deg): candidate poses whose motion (the pose itself: centroid displacement and
+    rotation angle) exceeds it are penalised in proportion to the excess.
+    Returns poses (B, 4, 4), final GO, starting GO."""
     count = len(bodies)
     centers = [apply_transform(initial[b], bodies[b].centroid)[0] for b in range(count)]
+    centroids = np.stack([b.centroid for b in bodies])
 
     def poses_of(x):
         x = x.reshape(len(x), count, 6)
         return np.stack([np.einsum("kij,jl->kil", rigid_matrix(x[:, b], centers[b]), initial[b])
                          for b in range(count)], axis=1)
 
-    projections = [v.geometry.projection_matrix for v in views_fixed]
-    objective = lambda x: -_score(views_fixed, bodies, poses_of(x), projections, settings.smoothing_px)
-    best, value, start = cma_minimise(objective, 6 * count, _rigid_stds(count, sigma_mm, sigma_deg), level.population,
-                              level.max_generations, seed)
+    def excess(poses):
+        if bound is None:
+            return 0.0
+        moved = np.einsum("kbij,bj->kbi", poses[..., :3, :3], centroids) + poses[..., :3, 3] - centroids
+        cosine = np.clip((np.trace(poses[..., :3, :3], axis1=-2, axis2=-1) - 1) / 2, -1, 1)
+        return (np.maximum(np.linalg.norm(moved, axis=-1) / bound[0] - 1, 0) +
+                np.maximum(np.degrees(np.arccos(cosine)) / bound[1] - 1, 0)).sum(axis=1)
+
+    projections = [v.projection() for v in views]
+
+    def objective(x):
+        poses = poses_of(x)
+        return -_score(views, bodies, poses, projections, settings.chunk) + excess(poses)
+
+    best, value, start = cma_minimise(objective, 6 * count, _rigid_stds(count, sigma_mm, sigma_deg),
+                                      level.population, level.max_generations, seed)
     return poses_of(best[None])[0], -value, -start
 
 
 def solve_geometry_9dof(view: FixedView, bodies: list[Body], level: Level, settings: RegistrationSettings,
                         seed: int) -> tuple[CArmGeometry, float, float]:
-    """Refine one view's geometry over the 9 DoF of :meth:`CArmGeometry.perturbed` with the reference
-    bodies fixed at their CT poses; source and detector offsets are searched at ``level.sigma_mm``."""
+    """Refine one view's (binned) geometry over the 9 DoF of :meth:`CArmGeometry.perturbed` with
+    ``bodies`` fixed at their CT poses: source and detector offsets searched at ``level.sigma_mm``,
+    the detector rotation at ``level.sigma_deg``. Returns the geometry, final GO, starting GO."""
     identity = np.tile(np.eye(4), (1, len(bodies), 1, 1))
-    stds = [level.sigma_mm * 2] * 6 + [np.radians(level.sigma_deg)] * 3
+    stds = [level.sigma_mm] * 6 + [np.radians(level.sigma_deg)] * 3
 
     def objective(x):
-        score = np.empty(len(x))
-        projections = np.stack([view.geometry.perturbed(p).projection_matrix for p in x])
-        drrs = splat_drrs(bodies, np.repeat(identity, len(x), axis=0), projections, view.geometry.shape,
-                          view.geometry.pixel_size)
-        score[:] = gradient_orientation(view, drrs, settings.smoothing_px)
-        return -score
+        projections = np.stack([view.projection(view.geometry.perturbed(p)) for p in x])
+        return -_score([view], bodies, np.repeat(identity, len(x), axis=0), [projections], settings.chunk)
 
     best, value, start = cma_minimise(objective, 9, stds, level.population, level.max_generations, seed)
     return view.geometry.perturbed(best), -value, -start
@@ -226,17 +393,12 @@ class RegistrationResult:
     geometries: list  # solved CArmGeometry per view (full resolution)
     poses: dict  # label -> 4x4 preoperative -> intraoperative
     reliable: dict  # label -> bool
-    scores: dict = field(default_factory=dict)
+    scores: dict = field(default_factory=dict)  # stage -> (GO before, GO after); fragment GO per label
     seconds: dict = field(default_factory=dict)
     warnings: list = field(default_factory=list)
 
 
-def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], reference_labels,
-             ct: sitk.Image | None = None, settings: RegistrationSettings = RegistrationSettings()) -> RegistrationResult:
-    """Register every fragment of ``labels`` to one or two fluoroscopy views (Eqs. 9a-b).
-
-    ``views``: (image array (rows, cols), nominal geometry) pairs. ``reference_labels``: the fragments
-    that did not move since the CT (the undislocated bone(s)); they fix the geometry and get identity."""
+def _check_views(views) -> None:
     if not 1 <= len(views) <= 4:
         raise InputError(f"expected one or two fluoroscopy views, got {len(views)}")
     for number, (image, geometry) in enumerate(views, start=1):
@@ -244,80 +406,156 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
             raise InputError(f"view {number}: fluoroscopy image must be 2D, got shape {np.shape(image)}")
         if np.asarray(image).shape != geometry.shape:
             raise InputError(f"view {number}: image shape {np.shape(image)} differs from its geometry {geometry.shape}")
+        if not np.all(np.isfinite(image)):
+            raise InputError(f"view {number}: fluoroscopy image holds non-finite values")
+
+
+def _full_resolution(coarse: CArmGeometry, factor: int) -> CArmGeometry:
+    return replace(coarse, pixel_size=coarse.pixel_size / factor,
+                   shape=(coarse.shape[0] * factor, coarse.shape[1] * factor))
+
+
+def solve_geometries(sample: Sampler, views, reference: list[int], moving: list[int], settings,
+                     timer: StageTimer, scores: dict) -> list[CArmGeometry]:
+    """Step 1 (Eq. 9a): each view's geometry from the reference bodies at their CT poses: a rigid
+    C-arm motion per level (the bodies' best rigid motion, inverted), then optionally the 9-DoF
+    refinement at the last level, kept only if it raises GO."""
+    geometries = [g for _, g in views]
+    identity = np.eye(4)[None]
+    for number, level in enumerate(settings.levels):
+        with timer.stage(f"geometry, {level.downsample}x"):
+            body = [sample(reference, level.sample_mm)]
+            hidden = [sample(moving, max(level.sample_mm, 3.0), weighted=False)] if moving else []
+            sigma = (settings.geometry_sigma_mm, settings.geometry_sigma_deg) if number == 0 else \
+                (level.sigma_mm, level.sigma_deg)
+            for k, (image, _) in enumerate(views):
+                fixed = _require(prepare_view(image, geometries[k], level, settings, body, identity, hidden=hidden),
+                                 k, reference)
+                pose, after, before = solve_rigid([fixed], body, identity, level, settings, *sigma,
+                                                  settings.seed + 10 * k + number)
+                # the bodies did not move: the C-arm did, by the inverse
+                geometries[k] = _full_resolution(fixed.geometry.moved(invert(pose[0])), level.downsample)
+                scores[f"geometry_{k}_{level.downsample}x"] = (before, after)
+    if settings.refine_geometry is not None:
+        level = settings.refine_geometry
+        with timer.stage("geometry, 9-DoF refinement"):
+            body = [sample(reference, level.sample_mm)]
+            for k, (image, _) in enumerate(views):
+                fixed = _require(prepare_view(image, geometries[k], level, settings, body, identity, hidden=hidden),
+                                 k, reference)
+                refined, after, before = solve_geometry_9dof(fixed, body, level, settings, settings.seed + 100 + k)
+                scores[f"geometry_{k}_9dof"] = (before, after)
+                if after > before:
+                    geometries[k] = _full_resolution(refined, level.downsample)
+    return geometries
+
+
+def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], reference_labels,
+             ct: sitk.Image | None = None, settings: RegistrationSettings = RegistrationSettings()) -> RegistrationResult:
+    """Register every fragment of ``labels`` to one or two fluoroscopy views (Eqs. 9a-b).
+
+    ``views``: (image array (rows, cols), nominal geometry) pairs. ``reference_labels``: the fragments
+    that did not move since the CT (the undislocated bone(s)); they fix the geometry and keep the
+    identity. Every other fragment's pose (preoperative -> intraoperative) is solved over all views,
+    started at its preoperative pose (module doc). ``ct``: CT-weighted DRRs (else binary)."""
+    _check_views(views)
     present = sorted(int(v) for v in np.unique(sitk.GetArrayFromImage(labels)) if v)
     reference = [v for v in present if v in set(reference_labels)]
     if not reference:
         raise InputError(f"no reference fragment among {present} (reference labels {sorted(reference_labels)})")
     moving = [v for v in present if v not in reference]
     timer = StageTimer()
-    result = RegistrationResult([g for _, g in views], {v: np.eye(4) for v in present}, {v: True for v in present})
-    geometries = [g for _, g in views]
-    for number, level in enumerate(settings.levels):
-        with timer.stage(f"geometry, {level.downsample}x"):
-            ref_body = [sample_body(labels, reference, level.sample_mm, ct)]
-            for k, (image, _) in enumerate(views):
-                fixed = prepare_view(image, geometries[k], level, settings)
-                fixed.moving_threshold = _moving_threshold(fixed, ref_body, settings)
-                sigma = (settings.geometry_sigma_mm, settings.geometry_sigma_deg) if number == 0 else \
-                    (level.sigma_mm, level.sigma_deg)
-                pose, after, before = solve_rigid([fixed], ref_body, np.eye(4)[None], level, settings,
-                                                  *sigma, settings.seed + 10 * k + number)
-                # the bodies did not move: the C-arm did, by the inverse
-                geometries[k] = _full_resolution(fixed.geometry.moved(invert(pose[0])), level.downsample)
-                result.scores[f"geometry_{k}_{level.downsample}x"] = (before, after)
-        if settings.refine_geometry and number == len(settings.levels) - 1:
-            with timer.stage("geometry, 9-DoF refinement"):
-                for k, (image, _) in enumerate(views):
-                    fixed = prepare_view(image, geometries[k], level, settings)
-                    fixed.moving_threshold = _moving_threshold(fixed, ref_body, settings)
-                    refined, after, before = solve_geometry_9dof(fixed, ref_body, replace(level, sigma_mm=0.5,
-                                                                 sigma_deg=0.3), settings, settings.seed + 100 + k)
-                    if after > before:
-                        geometries[k] = _full_resolution(refined, level.downsample)
+    result = RegistrationResult([], {v: np.eye(4) for v in present}, {v: True for v in present})
+    sample = Sampler(labels, ct)
+    geometries = solve_geometries(sample, views, reference, moving, settings, timer, result.scores)
     result.geometries = geometries
+    final = [after for key, (_, after) in result.scores.items()
+             if key.endswith(f"_{settings.levels[-1].downsample}x") and key.startswith("geometry")]
+    if max(final) < settings.reliable_go:  # no view's geometry explains the reference bones
+        result.warnings.append(f"geometry unreliable: final GO {max(final):.3f} of the reference fragments")
+        result.reliable.update({v: False for v in reference})
     if moving:
-        initial = np.stack([result.poses[v] for v in moving])
+        poses = np.stack([result.poses[v] for v in moving])
+        bound = (settings.max_translation_mm, settings.max_rotation_deg)
         for number, level in enumerate(settings.levels):
-            with timer.stage(f"bodies, {level.downsample}x"):
-                bodies = [sample_body(labels, [v], level.sample_mm, ct, v) for v in moving]
-                ref_body = [sample_body(labels, reference, level.sample_mm, ct)]
-                fixed_views = []
-                for k, (image, _) in enumerate(views):
-                    fixed = prepare_view(image, geometries[k], level, settings)
-                    fixed.background = splat_drrs(ref_body, np.eye(4)[None, None], fixed.geometry.projection_matrix,
-                                                  fixed.geometry.shape, fixed.geometry.pixel_size)[0]
-                    fixed.moving_threshold = _moving_threshold(fixed, ref_body + bodies, settings)
-                    fixed_views.append(fixed)
-                initial, after, before = solve_rigid(fixed_views, bodies, initial, level, settings,
-                                                     level.sigma_mm, level.sigma_deg, settings.seed + 1000 + number)
-                result.scores[f"bodies_{level.downsample}x"] = (before, after)
+            bodies = [sample([v], level.sample_mm, v) for v in moving]
+            still = [sample(reference, level.sample_mm)]
+            seed = settings.seed + 1000 + 10 * number
+            if number < settings.joint_levels:
+                with timer.stage(f"bodies jointly, {level.downsample}x"):
+                    fixed = _seen([prepare_view(image, geometries[k], level, settings, bodies, poses, still)
+                                   for k, (image, _) in enumerate(views)])
+                    if not fixed:
+                        continue
+                    poses, after, before = solve_rigid(fixed, bodies, poses, level, settings, level.sigma_mm,
+                                                       level.sigma_deg, seed, bound)
+                    result.scores[f"bodies_{level.downsample}x"] = (before, after)
+                continue
+            with timer.stage(f"each body, {level.downsample}x"):
+                for index in sorted(range(len(moving)), key=lambda i: -bodies[i].weights.sum()):
+                    others = still + [_moved(bodies[i], poses[i]) for i in range(len(moving)) if i != index]
+                    fixed = _seen([prepare_view(image, geometries[k], level, settings, [bodies[index]],
+                                                poses[index][None], others) for k, (image, _) in enumerate(views)])
+                    if not fixed:  # outside every detector: left where it was, flagged below
+                        continue
+                    pose, after, before = solve_rigid(fixed, [bodies[index]], poses[index][None], level, settings,
+                                                      level.sigma_mm, level.sigma_deg, seed + index, bound)
+                    poses[index] = pose[0]
+                    result.scores[f"body_{moving[index]}_{level.downsample}x"] = (before, after)
         for index, label in enumerate(moving):
-            result.poses[label] = initial[index]
-        gains = [after - before for key, (before, after) in result.scores.items() if key.startswith("bodies")]
-        if gains[0] <= 1e-4 or min(gains) < -1e-4:
-            result.warnings.append("registration of the moving fragments ended no better than it started")
-            for label in moving:
-                result.reliable[label] = False
-    for label in present:
-        if not _projects_inside(sample_body(labels, [label], 4.0, None, label), result.poses[label], geometries):
+            result.poses[label] = poses[index]
+        with timer.stage("reliability"):
+            _judge_fragments(result, sample, views, moving, reference, settings)
+    for label in moving:  # a reference bone keeps its known pose even if it is out of view
+        if not _projects_inside(sample([label], 4.0, label, weighted=False), result.poses[label], geometries):
             result.warnings.append(f"fragment {label} projects outside every detector")
             result.reliable[label] = False
     result.seconds = dict(timer.seconds, total=timer.total)
     return result
 
 
-def _moving_threshold(view: FixedView, bodies: list[Body], settings: RegistrationSettings) -> float:
-    drr = splat_drrs(bodies, np.tile(np.eye(4), (1, len(bodies), 1, 1)), view.geometry.projection_matrix,
-                     view.geometry.shape, view.geometry.pixel_size)
-    if view.background is not None:
-        drr = drr + view.background[None]
-    gx, gy = _gradients(drr, settings.smoothing_px)
-    return settings.moving_fraction * float(np.sqrt(gx ** 2 + gy ** 2).max())
+def _require(view: FixedView | None, index: int, reference) -> FixedView:
+    if view is None:
+        raise InputError(f"view {index + 1}: the reference fragments {reference} project outside the detector")
+    return view
 
 
-def _full_resolution(coarse: CArmGeometry, factor: int) -> CArmGeometry:
-    return replace(coarse, pixel_size=coarse.pixel_size / factor,
-                   shape=(coarse.shape[0] * factor, coarse.shape[1] * factor))
+def _seen(views: list) -> list[FixedView]:
+    """The prepared views in which the optimised bodies project onto the detector."""
+    return [view for view in views if view is not None]
+
+
+def _moved(body: Body, pose: np.ndarray) -> Body:
+    """``body`` with its samples moved by ``pose``: a still body of the DRR background."""
+    return Body(body.label, apply_transform(pose, body.points).astype(np.float32), body.weights,
+                apply_transform(pose, body.centroid)[0])
+
+
+def _judge_fragments(result: RegistrationResult, sample: Sampler, views, moving, reference, settings) -> None:
+    """Per moving fragment: its own GO (mask around its footprint, the others as background) at its
+    start and final pose over all views; reliable when final >= ``reliable_go`` and >= start."""
+    level = settings.levels[-1]
+    bodies = {v: sample([v], level.sample_mm, v) for v in moving}
+    for label in moving:
+        still = [sample(reference, level.sample_mm)] + [
+            _moved(bodies[v], result.poses[v]) for v in moving if v != label]
+        candidates = np.stack([np.eye(4), result.poses[label]])[:, None]
+        fixed = _seen([prepare_view(image, result.geometries[k], level, settings, [bodies[label]],
+                                    result.poses[label][None], still) for k, (image, _) in enumerate(views)])
+        if not fixed:
+            result.reliable[label] = False
+            continue
+        start, final = _score(fixed, [bodies[label]], candidates, [f.projection() for f in fixed], settings.chunk)
+        result.scores[f"fragment_{label}"] = (float(start), float(final))
+        if final < settings.reliable_go or final < start:
+            result.reliable[label] = False
+            result.warnings.append(f"fragment {label}: registration unreliable (GO {start:.3f} -> {final:.3f})")
+        motion = transform_error(result.poses[label], bodies[label].centroid)
+        if motion["translation_mm"] > 0.9 * settings.max_translation_mm or \
+                motion["rotation_deg"] > 0.9 * settings.max_rotation_deg:
+            result.reliable[label] = False
+            result.warnings.append(f"fragment {label}: registration unreliable (at the motion bound: "
+                                   f"{motion['translation_mm']:.1f} mm, {motion['rotation_deg']:.1f} deg)")
 
 
 def _projects_inside(body: Body, pose: np.ndarray, geometries: list[CArmGeometry]) -> bool:
@@ -352,3 +590,201 @@ def registration_error(estimate: np.ndarray, truth: np.ndarray, centroid_preop, 
     error = transform_error(residual, center)
     error["views"] = [transform_error(residual, center, d) for d in view_directions]
     return error
+
+
+
+def projection_distance_error(points, estimate: np.ndarray, truth: np.ndarray, solved: CArmGeometry,
+                              true: CArmGeometry) -> float:
+    """2D projection distance error (PDE, mm on the detector, mean over ``points``): preoperative
+    landmark points (N, 3) moved by the estimated pose and projected with the solved geometry, against
+    the same points moved by the true pose and projected with the true geometry."""
+    points = np.asarray(points, dtype=float)
+    seen = solved.project(apply_transform(estimate, points))
+    expected = true.project(apply_transform(truth, points))
+    return float(np.linalg.norm(seen - expected, axis=1).mean() * true.pixel_size)
+
+# --- files: registration.json, guidance and overlays ---------------------------------------------
+
+REGISTRATION_FORMAT = "fracture-reduction registration"
+# Overlay colour per fragment, in label order (RGB).
+PALETTE = ((230, 159, 0), (86, 180, 233), (0, 158, 115), (240, 228, 66), (0, 114, 178), (213, 94, 0),
+           (204, 121, 167), (255, 255, 255))
+
+
+def reference_fragments(present, plan: dict | None = None) -> list[int]:
+    """The fragments that fix the geometry: with a plan, those it leaves in place (identity: the
+    undislocated bones); else those of unfractured bones (a bone with one fragment); else the sacrum's."""
+    if plan:
+        still = [label for label in present if label in plan and np.allclose(plan[label], np.eye(4), atol=1e-6)]
+        if still and len(still) < len(present):
+            return still
+    by_bone = {}
+    for label in present:
+        by_bone.setdefault(bone_of_fragment(label), []).append(label)
+    whole = [labels[0] for labels in by_bone.values() if len(labels) == 1]
+    return sorted(whole) if whole and len(whole) < len(present) else sorted(by_bone.get(SACRUM, present[:1]))
+
+
+def read_plan(plan_dir) -> dict[int, np.ndarray]:
+    """Label -> plan matrix (preoperative -> planned) from PLAN_DIR/plan.json; InputError if malformed."""
+    path = Path(plan_dir) / "plan.json"
+    record = io.read_json(path)
+    fragments = record.get("fragments") if isinstance(record, dict) else None
+    if not isinstance(fragments, list) or not fragments:
+        raise InputError(f"{path}: expected a 'fragments' list of {{label, matrix}}")
+    plan = {}
+    for entry in fragments:
+        if not isinstance(entry, dict) or "label" not in entry or "matrix" not in entry:
+            raise InputError(f"{path}: every fragment needs 'label' and 'matrix'")
+        plan[int(entry["label"])] = check_rigid(io.read_matrix(entry["matrix"], f"{path}: fragment {entry['label']}"),
+                                                f"{path}: fragment {entry['label']} matrix")
+    return plan
+
+
+def guidance_records(poses: dict, plan: dict, centroids: dict, reference: list[int]) -> list[dict]:
+    """Per planned fragment: the guidance G(n) (:func:`guidance`) with the first reference fragment's
+    registration as T_3D2D(o), and its anatomical terms about the fragment's intraoperative centroid."""
+    reference_pose = poses[reference[0]]
+    records = []
+    for label in sorted(plan):
+        if label not in poses:
+            continue
+        matrix = guidance(poses[label], plan[label], reference_pose)
+        terms = guidance_terms(poses[label], plan[label], centroids[label], reference_pose)
+        records.append({"label": label, "matrix": np.round(matrix, 9).tolist(), **terms})
+    return records
+
+
+def _window(image: np.ndarray) -> np.ndarray:
+    """Fluoroscopy look (bone dark) as uint8 RGB, windowed between the 0.5 and 99.5 percentiles."""
+    low, high = np.percentile(image, (0.5, 99.5))
+    gray = np.round(255 * (1 - np.clip((image - low) / max(high - low, 1e-12), 0, 1))).astype(np.uint8)
+    return np.repeat(gray[..., None], 3, axis=-1)
+
+
+def _fragment_drr(body: Body, pose: np.ndarray, geometry: CArmGeometry, factor: int, level: Level) -> np.ndarray:
+    """Smoothed DRR of one body at ``pose`` on the ``factor``-binned detector of ``geometry``."""
+    coarse = geometry.downsampled(factor)
+    drr = splat_drrs([body], pose[None, None], coarse.projection_matrix, coarse.shape, coarse.pixel_size)[0]
+    sigma = smoothing_px(level.sample_mm, coarse, apply_transform(pose, body.centroid)[0])
+    return ndimage.gaussian_filter(drr, sigma)
+
+
+def overlay_image(image: np.ndarray, geometry: CArmGeometry, bodies: dict, poses: dict, planned: dict,
+                  level: Level) -> np.ndarray:
+    """RGB overlay (rows, cols, 3) uint8: the fluoroscopy image, the plan of each fragment as a
+    translucent silhouette in its colour (``planned``: label -> pose in the intraoperative scene) and
+    the Canny edges of each registered fragment's DRR in the same colour."""
+    rgb = _window(image).astype(np.float64)
+    factor = level.downsample
+    for index, label in enumerate(sorted(bodies)):
+        colour = np.array(PALETTE[index % len(PALETTE)], float)
+        if label in planned:
+            drr = _fragment_drr(bodies[label], planned[label], geometry, factor, level)
+            silhouette = np.kron(drr > 0.1 * drr.max(), np.ones((factor, factor), bool)) if drr.max() > 0 else None
+            if silhouette is not None:
+                rgb[silhouette] = 0.75 * rgb[silhouette] + 0.25 * colour
+        drr = _fragment_drr(bodies[label], poses[label], geometry, factor, level)
+        if drr.max() <= 0:
+            continue
+        scaled = sitk.GetImageFromArray((drr / drr.max()).astype(np.float32))
+        edges = sitk.GetArrayFromImage(sitk.CannyEdgeDetection(scaled, 0.02, 0.08, [1.0, 1.0])) > 0
+        rgb[np.kron(edges, np.ones((factor, factor), bool))] = colour
+    return np.round(rgb).astype(np.uint8)
+
+
+def _write_png(path: Path, rgb: np.ndarray) -> None:
+    with io.atomic_path(path, overwrite=True) as temporary:
+        sitk.WriteImage(sitk.GetImageFromArray(rgb, isVector=True), str(temporary))
+
+
+def _read_views(views) -> list[tuple[str, np.ndarray, CArmGeometry]]:
+    """(name, image array, nominal geometry) per (image path, geometry path); InputError if bad."""
+    if not views or len(views) > 4:
+        raise InputError(f"--views: expected one or two IMAGE GEOMETRY pairs, got {len(views or [])}")
+    loaded = []
+    for pair in views:
+        if len(pair) != 2:
+            raise InputError(f"--views: expected IMAGE GEOMETRY pairs, got {pair!r}")
+        image_path, geometry_path = Path(pair[0]), Path(pair[1])
+        image = sitk.GetArrayFromImage(io.read_image(image_path, dimension=2)).astype(np.float64)
+        geometry = CArmGeometry.load(geometry_path)
+        if image.shape != geometry.shape:
+            raise InputError(f"{image_path}: image shape {image.shape} differs from {geometry_path} {geometry.shape}")
+        if not np.all(np.isfinite(image)):
+            raise InputError(f"{image_path}: holds non-finite pixel values")
+        name = image_path.name.split(".")[0]
+        if name in [n for n, _, _ in loaded]:
+            name = f"{name}_{len(loaded)}"
+        loaded.append((name, image, geometry))
+    return loaded
+
+
+def register_files(labels_path, views, out_dir, plan_dir=None, ct_path=None, overwrite: bool = False,
+                   settings: RegistrationSettings = RegistrationSettings(), reference=None) -> Path:
+    """Register a fragment label map to one or two fluoroscopy views and write REG_DIR atomically.
+
+    ``views``: [(image path (2D, -log I/I0), geometry JSON path (nominal C-arm)), ...]. The reference
+    fragments (``reference`` labels, default :func:`reference_fragments`) fix each view's geometry;
+    the others are solved from their preoperative poses. REG_DIR holds ``registration.json``:
+    ``seconds`` (wall time of this call), ``views`` (name, image and the solved geometry,
+    :meth:`CArmGeometry.to_dict`), ``fragments`` [{label, matrix (4x4 LPS, preoperative ->
+    intraoperative), reliable, go (own GO at the start and the end)}], ``warnings``, and with
+    ``plan_dir`` (plan.json: fragments [{label, matrix preoperative -> planned}]) ``guidance``
+    [{label, matrix, translation_mm, rotation_deg}] and ``guidance_seconds`` (the guidance from the
+    registration and the plan, given the fragments' preoperative centroids); and ``overlay_NAME.png``
+    per view (DRR Canny edges of the registered fragments and, with a plan, their planned poses as
+    translucent silhouettes, one colour per fragment). InputError for bad input, before any output.
+    """
+    started = time.perf_counter()
+    out_dir = io.check_output(out_dir, overwrite)
+    labels = io.read_image(labels_path)
+    check_label_map(labels, str(labels_path))
+    labels = sitk.Cast(labels, sitk.sitkInt32) if labels.GetPixelID() not in (sitk.sitkUInt8, sitk.sitkInt16,
+                                                                             sitk.sitkUInt16, sitk.sitkInt32) else labels
+    loaded = _read_views(views)
+    ct = None
+    if ct_path is not None:
+        ct = io.read_image(ct_path)
+        io.check_same_grid(ct, labels, str(ct_path), str(labels_path))
+    plan = read_plan(plan_dir) if plan_dir is not None else None
+    present = sorted(int(v) for v in np.unique(sitk.GetArrayFromImage(labels)) if v)
+    if reference is None:
+        reference = reference_fragments(present, plan)
+    elif not set(reference) & set(present):
+        raise InputError(f"reference fragments {sorted(reference)}: none is in {labels_path}")
+    reference = sorted(set(reference) & set(present))
+    result = register(labels, [(image, geometry) for _, image, geometry in loaded], reference, ct, settings)
+    for warning in result.warnings:
+        log.warning("%s: %s", labels_path, warning)
+    record = {"format": REGISTRATION_FORMAT, "labels": str(labels_path), "reference": reference,
+              "views": [{"name": name, "image": str(Path(pair[0])), **geometry.to_dict()}
+                        for (name, _, _), pair, geometry in zip(loaded, views, result.geometries)],
+              "fragments": [{"label": label, "matrix": np.round(result.poses[label], 9).tolist(),
+                             "reliable": bool(result.reliable[label]),
+                             "go": [round(x, 4) for x in result.scores.get(f"fragment_{label}", ())]}
+                            for label in present],
+              "scores": {k: [round(float(x), 4) for x in v] for k, v in result.scores.items()},
+              "stage_seconds": {k: round(v, 3) for k, v in result.seconds.items()},
+              "warnings": list(result.warnings)}
+    planned = {}
+    if plan is not None:
+        missing = sorted(set(present) - set(plan))
+        if missing:
+            record["warnings"].append(f"the plan has no matrix for fragment(s) {missing}")
+        centroids_preop = centroids(labels, present)  # preoperative data: not part of the guidance time
+        guidance_start = time.perf_counter()
+        record["guidance"] = guidance_records(result.poses, plan, centroids_preop, reference)
+        record["guidance_seconds"] = round(time.perf_counter() - guidance_start, 4)
+        # where the plan puts each fragment in the intraoperative scene: G(n) @ T_3D2D(n)
+        planned = {g["label"]: compose(np.array(g["matrix"]), result.poses[g["label"]]) for g in record["guidance"]}
+    level = settings.levels[-1]
+    bodies = {label: sample_body(labels, [label], level.sample_mm, ct, label) for label in present}
+    with io.atomic_directory(out_dir, overwrite) as folder:
+        for (name, image, _), geometry in zip(loaded, result.geometries):
+            _write_png(folder / f"overlay_{name}.png",
+                       overlay_image(image, geometry, bodies, result.poses, planned, level))
+        record["overlays"] = [f"overlay_{name}.png" for name, _, _ in loaded]
+        record["seconds"] = round(time.perf_counter() - started, 3)
+        io.write_json(folder / "registration.json", record)
+    return Path(out_dir)

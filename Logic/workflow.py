@@ -141,10 +141,13 @@ def run_case(case_dir, out, template, segmentation: str = "cmf", methods=("adapt
               "segmentation": {"method": segmentation, "seconds": round(timer.seconds["segmentation"], 2),
                                **segmentation_scores(io.read_image(case["folder"] / "labels.nii.gz"),
                                                      io.read_image(labels))}}
+    # The simulated study gives the planner the dislocated bones, as the source study did.
+    dislocated = sorted({f["bone"] for f in case["fragments"] if f["dislocated"]}) or None
     plans = {}
     for method in methods:
         with timer.stage(f"planning ({method})"):
-            plan_dir = plan_files(labels, template, folder / "plan" / method, method=method, overwrite=True)
+            plan_dir = plan_files(labels, template, folder / "plan" / method, method=method, overwrite=True,
+                                  dislocated=dislocated)
         record = io.read_json(Path(plan_dir) / "plan.json")
         plans[method] = {"method": method, "seconds": round(timer.seconds[f"planning ({method})"], 2),
                          "fragments": plan_errors(_matrices(record["fragments"]), case)}

@@ -1,5 +1,8 @@
+import json
 import subprocess
 import sys
+
+import numpy as np
 
 import pytest
 
@@ -31,19 +34,39 @@ def test_unknown_subcommand_exits_2(capsys):
     assert caught.value.code == 2
 
 
-def test_quick_demo_simulates_a_case_and_says_what_is_missing(tmp_path, monkeypatch):
+def test_quick_demo_runs_every_stage_and_reports_finite_figures(tmp_path, monkeypatch):
+    """The README's first command, with short settings: every report.json key of issue 9 holds numbers."""
     monkeypatch.setenv("FRACTURE_REDUCTION_CACHE", str(tmp_path / "cache"))
     result = subprocess.run([sys.executable, "-m", "fracture_reduction", "demo", "--quick", "--out",
-                             str(tmp_path / "demo")], capture_output=True, text=True, timeout=600)
-    assert result.returncode == 0, result.stderr
-    assert (tmp_path / "demo" / "case" / "case.json").exists()
-    assert "stages not built yet" in result.stdout
+                             str(tmp_path / "demo")], capture_output=True, text=True, timeout=900)
+    assert result.returncode == 0, result.stderr[-3000:]
+    report = json.loads((tmp_path / "demo" / "report.json").read_text())
+    assert report["case"] == {"subject": 0, "category": "unilateral-2", "seed": 0}
+    numbers = []
+    for f in report["segmentation"]["fragments"]:
+        numbers += [f["dice"], f["hausdorff_mm"]]
+    for f in report["planning"]["fragments"]:
+        numbers += [f["error_translation_mm"], f["error_rotation_deg"]]
+    for f in report["registration"]["fragments"]:
+        numbers += [f["error_translation_mm"], f["error_rotation_deg"], f["error_in_plane_mm"],
+                    f["error_out_of_plane_mm"]]
+        assert isinstance(f["reliable"], bool)
+    for f in report["guidance"]["fragments"]:
+        numbers += [*f["translation_mm"], *f["rotation_deg"]]
+    for stage in ("segmentation", "planning", "registration", "guidance"):
+        numbers.append(report[stage]["seconds"])
+    assert numbers and np.all(np.isfinite(numbers))
+    assert report["segmentation"]["method"] == "cmf" and report["planning"]["method"] == "adaptive"
+    assert len(report["guidance"]["fragments"]) >= 2
+    assert (tmp_path / "demo" / "report.html").stat().st_size > 10_000
+    assert (tmp_path / "demo" / "plan_ap.png").exists() and (tmp_path / "demo" / "guidance_ap.png").exists()
+    assert "still to do" in result.stdout
 
 
-def test_a_stage_not_built_yet_exits_2_naming_it(tmp_path, capsys):
+def test_render_of_a_folder_without_results_exits_2_in_one_line(tmp_path, capsys):
     assert main(["render", str(tmp_path), "--out", str(tmp_path / "images")]) == 2
     message = capsys.readouterr().err.strip()
-    assert "rendering stage is not built" in message and "\n" not in message
+    assert "holds no case.json" in message and "\n" not in message
     assert not (tmp_path / "images").exists()
 
 

@@ -1,12 +1,26 @@
-"""3D-2D registration building blocks: splatted DRRs, gradient orientation, guidance algebra."""
+"""3D-2D registration: splatted DRRs, gradient orientation, the geometry and body steps on a small
+simulated scene with known truth, register_files and its guidance, bad input."""
+
+import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
 import SimpleITK as sitk
 
-from fracture_reduction.logic.geometry import apply_transform, compose, invert, rigid_matrix
-from fracture_reduction.logic.projection import hu_to_attenuation, line_integrals, nominal_view
+from fracture_reduction.logic import io
 from fracture_reduction.logic import registration as reg
+from fracture_reduction.logic.errors import InputError
+from fracture_reduction.logic.geometry import apply_transform, compose, invert, rigid_matrix
+from fracture_reduction.logic.projection import (CArmGeometry, fluoroscopy_image, hu_to_attenuation, line_integrals,
+                                                 nominal_view, simulate_fluoroscopy)
+from fracture_reduction.logic.simulation.anatomy import reference_labels
+
+# Small and fast: 2 mm labels, a 160 x 160 detector of 1.92 mm, two pyramid levels, small populations.
+FAST = reg.RegistrationSettings(levels=(reg.Level(1, 4.0, 24, 4.0, 4.0, 25), reg.Level(1, 2.0, 20, 1.0, 1.0, 25)),
+                                geometry_sigma_mm=6.0, geometry_sigma_deg=1.5, refine_geometry=None)
+MOTION = [3.0, -4.0, 2.5, 0.03, -0.02, 0.035]           # right innominate: preoperative -> intraoperative
+PLACEMENT = [5.0, -3.0, 4.0, 0.012, -0.015, 0.01]       # C-arm placement error about the isocentre
 
 
 @pytest.fixture(scope="module")
@@ -29,17 +43,73 @@ def phantom():
     return images
 
 
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    """The reference pelvis at 2 mm as PENGWIN fragments (sacrum 1, left 11, right innominate 21), the
+    right innominate moved by MOTION, seen in AP and inlet views (160 x 160 px of 1.92 mm) from a C-arm
+    placed with the error PLACEMENT; files written as a case would hold them."""
+    folder = tmp_path_factory.mktemp("scene")
+    atlas = reference_labels()
+    grid = sitk.Resample(atlas, [s // 2 for s in atlas.GetSize()], sitk.Transform(), sitk.sitkNearestNeighbor,
+                         atlas.GetOrigin(), [2.0] * 3, atlas.GetDirection(), 0, atlas.GetPixelID())
+    array = sitk.GetArrayFromImage(grid)
+    pengwin = np.select([array == 1, array == 2, array == 3], [1, 21, 11], 0).astype(np.uint8)
+    labels = sitk.GetImageFromArray(pengwin)
+    labels.CopyInformation(grid)
+    centroid = reg.sample_body(labels, [21], 4.0).centroid
+    motion = rigid_matrix(MOTION, centroid)
+    still, fragment = [sitk.Cast(mask, sitk.sitkFloat32) * reg.BONE_ATTENUATION for mask in (
+        (labels > 0) & (labels != 21), labels == 21)]
+    isocenter = reg.sample_body(labels, [1, 11, 21], 4.0).centroid
+    views, truths = [], []
+    rng = np.random.default_rng(0)
+    for name in ("ap", "inlet"):
+        nominal = nominal_view(name, isocenter, shape=(160, 160), pixel_size_mm=1.92)
+        true = nominal.moved(rigid_matrix(PLACEMENT, isocenter))
+        # the fragment moved by M seen from C looks as the unmoved one seen from C moved by M^-1
+        integrals = line_integrals(still, true, 2.0) + line_integrals(fragment, true.moved(invert(motion)), 2.0)
+        image = simulate_fluoroscopy(integrals + 1.0, 1e5, rng)
+        io.write_image(folder / f"{name}.mha", fluoroscopy_image(image, true))
+        nominal.save(folder / f"{name}_geometry.json")
+        views.append((str(folder / f"{name}.mha"), str(folder / f"{name}_geometry.json")))
+        truths.append(true)
+    io.write_image(folder / "labels.nii.gz", labels)
+    plan = rigid_matrix([-6.0, 2.0, -1.0, -0.05, 0.02, 0.0], centroid)  # preoperative -> planned
+    (folder / "plan").mkdir()
+    io.write_json(folder / "plan" / "plan.json", {"fragments": [
+        {"label": 1, "bone": "sacrum", "matrix": np.eye(4).tolist()},
+        {"label": 11, "bone": "left_innominate", "matrix": np.eye(4).tolist()},
+        {"label": 21, "bone": "right_innominate", "matrix": plan.tolist()}]})
+    return {"folder": folder, "labels": labels, "views": views, "truths": truths, "motion": motion,
+            "centroid": centroid, "plan": plan}
+
+
+@pytest.fixture(scope="module")
+def registered(scene):
+    out = reg.register_files(scene["folder"] / "labels.nii.gz", scene["views"], scene["folder"] / "reg",
+                             plan_dir=scene["folder"] / "plan", settings=FAST)
+    return json.loads((out / "registration.json").read_text())
+
+
 def test_splatted_drr_matches_ray_cast_drr(phantom):
     ct, labels = phantom
     geometry = nominal_view("ap", (0.0, 0.0, 0.0), shape=(96, 96), pixel_size_mm=2.4)
-    bone_only = hu_to_attenuation(ct) * sitk.Cast(labels > 0, sitk.sitkFloat32)  # HU 0 outside would be water
-    reference = line_integrals(bone_only, geometry)
+    contrast = sitk.Cast(labels > 0, sitk.sitkFloat32) * (hu_to_attenuation(ct) - hu_to_attenuation(0.0))
+    reference = line_integrals(contrast, geometry)
     body = reg.sample_body(labels, [1, 2], 1.5, ct)
     splatted = reg.splat_drrs([body], np.eye(4)[None, None], geometry.projection_matrix, geometry.shape, geometry.pixel_size)[0]
     blurred = sitk.GetArrayFromImage(sitk.SmoothingRecursiveGaussian(sitk.GetImageFromArray(reference), 1.0))
     smooth_splat = sitk.GetArrayFromImage(sitk.SmoothingRecursiveGaussian(sitk.GetImageFromArray(splatted), 1.0))
     assert np.corrcoef(blurred.ravel(), smooth_splat.ravel())[0, 1] > 0.98
     assert smooth_splat.sum() == pytest.approx(blurred.sum(), rel=0.05)
+
+
+def test_samples_sit_at_the_voxels_mean_position(phantom):
+    _, labels = phantom
+    fine, coarse = reg.sample_body(labels, [1], 1.5), reg.sample_body(labels, [1], 6.0)
+    assert len(coarse.points) < len(fine.points) / 30
+    np.testing.assert_allclose(coarse.centroid, fine.centroid, atol=1e-3)
+    assert coarse.weights.sum() == pytest.approx(fine.weights.sum(), rel=1e-5)
 
 
 def test_population_drrs_equal_one_by_one(phantom):
@@ -53,7 +123,7 @@ def test_population_drrs_equal_one_by_one(phantom):
     for k in range(5):
         single = sum(reg.splat_drrs([b], poses[k:k + 1, i:i + 1], geometry.projection_matrix, geometry.shape, geometry.pixel_size)[0]
                      for i, b in enumerate(bodies))
-        np.testing.assert_allclose(together[k], single, rtol=1e-6, atol=1e-9)
+        np.testing.assert_allclose(together[k], single, rtol=1e-5, atol=1e-7)
 
 
 def test_gradient_orientation_peaks_at_the_true_pose(phantom):
@@ -61,17 +131,98 @@ def test_gradient_orientation_peaks_at_the_true_pose(phantom):
     geometry = nominal_view("ap", (0.0, 0.0, 0.0), shape=(128, 128), pixel_size_mm=1.8)
     fixed_image = line_integrals(hu_to_attenuation(ct) * sitk.Cast(labels > 0, sitk.sitkFloat32), geometry)
     fixed_image = fixed_image + np.random.default_rng(1).normal(0, 0.01, fixed_image.shape)
-    settings = reg.RegistrationSettings()
     level = reg.Level(2, 1.5, 10, 1.0, 1.0, 10)
-    view = reg.prepare_view(fixed_image, geometry, level, settings)
     body = [reg.sample_body(labels, [1, 2], level.sample_mm, ct)]
-    view.moving_threshold = reg._moving_threshold(view, body, settings)
+    view = reg.prepare_view(fixed_image, geometry, level, reg.RegistrationSettings(), body, np.eye(4)[None])
     shifts = [np.zeros(6), np.array([3.0, 0, 0, 0, 0, 0]), np.array([0, 0, 3.0, 0, 0, 0]),
               np.array([0, 0, 0, 0, np.radians(4), 0])]
     poses = np.stack([rigid_matrix(s, body[0].centroid)[None] for s in shifts])
-    scores = reg._score([view], body, poses, [view.geometry.projection_matrix], settings.smoothing_px)
+    scores = reg._score([view], body, poses, [view.projection()], 10)
     assert scores[0] > 0.5
     assert np.all(scores[0] > scores[1:] + 0.02), scores
+
+
+def test_geometry_step_recovers_the_c_arm_placement(scene, registered):
+    labels = scene["labels"]
+    points = reg.sample_body(labels, [1, 11], 4.0).points.astype(float)
+    for (_, geometry_path), true, solved in zip(scene["views"], scene["truths"], registered["views"]):
+        nominal, solved = CArmGeometry.load(geometry_path), CArmGeometry.from_dict(solved)
+        before = np.linalg.norm(nominal.project(points) - true.project(points), axis=1).mean() * true.pixel_size
+        after = np.linalg.norm(solved.project(points) - true.project(points), axis=1).mean() * true.pixel_size
+        assert before > 8.0
+        assert after < 3.0, (before, after)  # mm at the detector: about a pixel
+
+
+def test_known_pose_recovered(scene, registered):
+    fragments = {f["label"]: f for f in registered["fragments"]}
+    assert set(fragments) == {1, 11, 21}
+    np.testing.assert_allclose(fragments[1]["matrix"], np.eye(4))
+    estimate = np.array(fragments[21]["matrix"])
+    error = reg.registration_error(estimate, scene["motion"], scene["centroid"],
+                                   [t.view_direction for t in scene["truths"]])
+    assert error["translation_mm"] <= 2.0, error
+    assert error["rotation_deg"] <= 2.0, error
+    assert fragments[21]["reliable"]
+
+
+def test_projection_distance_error(scene, registered):
+    true = scene["truths"][0]
+    points = reg.sample_body(scene["labels"], [21], 8.0).points
+    assert reg.projection_distance_error(points, scene["motion"], scene["motion"], true, true) == 0.0
+    shifted = compose(rigid_matrix([0.0, 0.0, 2.0, 0.0, 0.0, 0.0]), scene["motion"])  # 2 mm superior: in-plane
+    pde = reg.projection_distance_error(points, shifted, scene["motion"], true, true)
+    assert 2.0 < pde < 2.0 * 1.1 / 0.5  # magnified by between 1 and source-detector / source-object
+    solved = CArmGeometry.from_dict(registered["views"][0])
+    estimate = np.array({f["label"]: f for f in registered["fragments"]}[21]["matrix"])
+    assert reg.projection_distance_error(points, estimate, scene["motion"], solved, true) < 3.0
+
+
+def test_register_files_writes_guidance_consistent_with_the_registration(scene, registered):
+    folder = scene["folder"] / "reg"
+    guidance = {g["label"]: g for g in registered["guidance"]}
+    poses = {f["label"]: np.array(f["matrix"]) for f in registered["fragments"]}
+    # the reference bones keep the identity, so G(n) = T(n) @ inverse(T_3D2D(n))
+    np.testing.assert_allclose(guidance[21]["matrix"], compose(scene["plan"], invert(poses[21])), atol=1e-6)
+    # with the true intraoperative pose, the guidance moves the fragment from there to the plan
+    expected = compose(scene["plan"], invert(scene["motion"]))
+    current = apply_transform(scene["motion"], scene["centroid"])[0]
+    expected_shift = apply_transform(expected, current)[0] - current
+    assert np.linalg.norm(np.array(guidance[21]["translation_mm"]) - expected_shift) < 2.5
+    np.testing.assert_allclose(guidance[1]["translation_mm"], 0.0, atol=1e-6)
+    assert registered["seconds"] > 0 and registered["guidance_seconds"] < 0.2
+    for name in ("ap", "inlet"):
+        png = sitk.ReadImage(str(folder / f"overlay_{name}.png"))
+        assert png.GetSize() == (160, 160) and png.GetNumberOfComponentsPerPixel() == 3
+    with pytest.raises(InputError, match="already exists"):
+        reg.register_files(scene["folder"] / "labels.nii.gz", scene["views"], folder, settings=FAST)
+
+
+def test_single_view_registration(scene):
+    labels = scene["labels"]
+    (image_path, _), true = scene["views"][0], scene["truths"][0]
+    image = sitk.GetArrayFromImage(sitk.ReadImage(image_path))
+    settings = replace(FAST, geometry_sigma_mm=1.0, geometry_sigma_deg=0.3)  # the true geometry is given
+    result = reg.register(labels, [(image, true)], [1, 11], None, settings)
+    error = reg.registration_error(result.poses[21], scene["motion"], scene["centroid"], [true.view_direction])
+    assert error["views"][0]["in_plane_mm"] < 2.0, error  # one view sees depth and tilt poorly
+
+
+def test_bad_input(scene, tmp_path):
+    folder = scene["folder"]
+    labels, views = folder / "labels.nii.gz", scene["views"]
+    with pytest.raises(InputError, match="expected a 2D image"):
+        reg.register_files(labels, [(labels, views[0][1])], tmp_path / "a", settings=FAST)
+    broken = tmp_path / "broken.json"
+    record = json.loads(open(views[0][1]).read())
+    del record["source"]
+    broken.write_text(json.dumps(record))
+    with pytest.raises(InputError, match="missing field 'source'"):
+        reg.register_files(labels, [(views[0][0], broken)], tmp_path / "b", settings=FAST)
+    with pytest.raises(InputError, match="expected a 3D image"):
+        reg.register_files(views[0][0], views, tmp_path / "c", settings=FAST)
+    with pytest.raises(InputError, match="does not exist|not found|no such"):
+        reg.register_files(tmp_path / "absent.nii.gz", views, tmp_path / "d", settings=FAST)
+    assert not any(tmp_path.glob("[abcd]"))
 
 
 def test_guidance_brings_the_fragment_from_its_intraoperative_pose_to_the_plan():

@@ -1,0 +1,232 @@
+"""Benchmark of the multi-body 3D-2D registration (issue 7, study sections 4.2 / 5.2).
+
+Simulated unilateral 2-body and 3-body cases of the built-in atlas (subject k, category unilateral-2 for
+even k and unilateral-3 for odd k, seed 0), AP + inlet views, registered from the preoperative poses and
+the nominal C-arm geometry with the ground-truth fragment labels and the CT (``register_files``).
+Per dislocated fragment: translation / rotation error against the true intraoperative pose, split in-plane
+/ out-of-plane per view (geometry.transform_error along each view's true direction), success (< 5 mm and
+< 5 deg), wall and CPU seconds per registration, the machine's load. Cases are cached in
+``~/.cache/fracture-reduction/registration-bench-v1`` (a case takes minutes to simulate).
+
+    nice -n 5 python benchmarks/bench_registration.py --cases 40 --minutes 60
+
+writes ``benchmarks/results/registration.md`` and ``registration.json`` beside it. ``--minutes`` stops
+starting new cases after that long (the table says how many ran).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from fracture_reduction.logic.projection import CArmGeometry
+from fracture_reduction.logic.registration import RegistrationSettings, register_files, registration_error
+from fracture_reduction.logic.simulation.atlas import builtin_atlas
+from fracture_reduction.logic.simulation.case import simulate_case
+
+ROOT = Path(__file__).resolve().parent
+CACHE = Path(os.environ.get("FRACTURE_REDUCTION_CACHE", Path.home() / ".cache" / "fracture-reduction")) / \
+    "registration-bench-v1"
+
+
+def case_folder(k: int, simulate: bool) -> Path | None:
+    """The cached case of subject ``k`` (simulated now if ``simulate``; else None when absent)."""
+    category = "unilateral-2" if k % 2 == 0 else "unilateral-3"
+    folder = CACHE / f"case_{k:03d}_{category}"
+    if not (folder / "case.json").exists():
+        if not simulate:
+            return None
+        simulate_case(builtin_atlas(), k, category, 0, folder)
+    return folder
+
+
+def cpu_seconds() -> float:
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
+
+
+def run_case(folder: Path, settings: RegistrationSettings, names=("ap", "inlet")) -> dict:
+    """Register one case; errors of its dislocated fragments and the seconds it took."""
+    case = json.loads((folder / "case.json").read_text())
+    views = [(folder / "views" / f"{n}.mha", folder / "views" / f"{n}_geometry.json") for n in names]
+    truths = [CArmGeometry.load(folder / "views" / f"{n}_geometry_true.json") for n in names]
+    with tempfile.TemporaryDirectory() as scratch:
+        wall, cpu = time.perf_counter(), cpu_seconds()
+        out = register_files(folder / "labels.nii.gz", views, Path(scratch) / "reg", ct_path=folder / "ct.nii.gz",
+                             settings=settings)
+        wall, cpu = time.perf_counter() - wall, cpu_seconds() - cpu
+        record = json.loads((out / "registration.json").read_text())
+    solved = {f["label"]: f for f in record["fragments"]}
+    rows = []
+    for fragment in case["fragments"]:
+        if not fragment["dislocated"]:
+            continue
+        estimate = np.array(solved[fragment["label"]]["matrix"])
+        error = registration_error(estimate, np.array(fragment["intraoperative"]), fragment["centroid_mm"],
+                                   [t.view_direction for t in truths])
+        rows.append({"label": fragment["label"], "volume_ml": fragment["volume_ml"],
+                     "reliable": solved[fragment["label"]]["reliable"],
+                     "translation_mm": error["translation_mm"], "rotation_deg": error["rotation_deg"],
+                     "views": {n: {k: e[k] for k in ("in_plane_mm", "out_of_plane_mm", "in_plane_deg", "out_of_plane_deg")}
+                               for n, e in zip(names, error["views"])}})
+    geometry_mm = []
+    for view, true in zip(record["views"], truths):
+        points = np.array([f["centroid_mm"] for f in case["fragments"]])
+        solved_geometry = CArmGeometry.from_dict(view)
+        geometry_mm.append(float(np.linalg.norm(solved_geometry.project(points) - true.project(points), axis=1).mean()
+                                 * true.pixel_size))
+    return {"case": folder.name, "category": case["category"], "seconds": wall, "cpu_seconds": cpu,
+            "load": os.getloadavg()[0], "geometry_reprojection_mm": geometry_mm, "fragments": rows}
+
+
+NOTES = """
+## Diagnosis and profile (case_000, unilateral-2, AP + inlet; measured while developing)
+
+| version | AP / inlet geometry reprojection mm | fragment 21 (264 ml) | fragment 22 (27 ml) | seconds |
+|---|---|---|---|---|
+| before (cos^2 GO, 1 px gradients, whole-detector mask, levels 8x/4x, 9-DoF) | 1.57 / 11.79 | 3.35 mm / 11.00 deg | 3.96 mm / 0.69 deg | 389 wall, 192 CPU |
+| + gradients smoothed by half the projected sample spacing, cos(2 angle) GO, footprint mask | 0.17 / 0.33 | 0.10 mm / 0.20 deg | 0.68 mm / 2.06 deg | 184 wall, 59 CPU |
+| + per-body searches with motion bounds, no 9-DoF, smaller populations (bench settings) | 0.50 / 0.27 | 0.23 mm / 0.20 deg | 1.71 mm / 0.49 deg | 169 wall, 42 CPU |
+| + one-bincount splatting, cached samples (final code) | 0.20 / 0.33 | 0.26 mm / 0.24 deg | 0.69 mm / 0.44 deg | 122 wall, 27 CPU |
+
+Why accuracy was poor: a splatted DRR is only as fine as its samples; its gradients at sigma = 1 px
+showed the sample grid (2-3 px apart), so GO did not peak at the truth (AP view, reference bones at the true
+geometry: GO rose monotonically from 0.41 to 0.49 over a 4 deg turn about the vertical axis). Smoothing both
+images by half the projected sample spacing made GO peak at the true pose along every probed direction
+(depth, in-plane, tilt; e.g. AP 0.543 at the truth, 0.527 at 3 mm depth, 0.31 at 3 mm in-plane). cos^2 GO
+scores unrelated edges 0.5 on average, so poses with more DRR edges scored higher; cos(2 angle) scores them 0.
+The geometry mask now leaves out the pixels around the fragments that moved, and every mask is restricted to
+the optimised bodies' footprint (no skin line, no table). In the 3-body case_001 the joint 18-DoF coarse search
+let a 108 ml fragment flip (10.5 mm / 29.5 deg); per-body searches with a motion bound gave 0.20 mm / 0.50 deg.
+
+Profile (pyinstrument): splatting took 80% of the time before (4 masked bincounts per sample, float64); the
+padded one-bincount splat is 3x faster (14.4 -> 4.7 ms CPU per candidate, 60k samples, 256 x 256 px);
+sampling the bodies (np.unique over 3D block keys) took ~10% and is now keyed in 1D and cached. In the final
+code the geometry step is ~55% of the time (the reference bones are ~68k samples at 2 mm), the Gaussian
+gradients ~15%.
+
+## Changes after this run (not yet in the table above)
+
+The run above used a motion bound per pyramid level (30 mm / 20 deg from where each level starts), so a
+fragment could drift up to twice that; case_021's 38 ml fragment 13 ended 18.2 mm / 28.4 deg off and was
+not flagged. The code now bounds each fragment's total motion from its preoperative pose (25 mm / 15 deg)
+and flags a fragment whose motion ends within 90% of the bound as unreliable. Re-run of the cases with a
+failed fragment, final code (label, volume: error, flag):
+
+| case | fragment | run above | final code | final code flag |
+|---|---|---|---|---|
+| case_021 | 13, 38 ml | 18.22 mm / 28.42 deg | 3.78 mm / 15.39 deg | unreliable (at bound) |
+| case_024 | 12, 73 ml | 38.99 mm / 22.79 deg | 27.00 mm / 11.30 deg | unreliable (at bound) |
+| case_008 | 22, 15 ml | 32.09 mm / 32.15 deg | 20.01 mm / 13.10 deg | unreliable (at bound) |
+| case_007 | 13, 44 ml | 7.67 mm / 7.21 deg | 9.90 mm / 10.59 deg | reliable (missed) |
+| case_006 | 12, 15 ml | 3.97 mm / 0.61 deg | 10.47 mm / 6.33 deg | reliable (missed) |
+
+The bound limits and mostly reports these failures but does not fix them: small (15-75 ml) fragments that
+moved 10-13 mm fall into wrong optima of the coarse search, and the outcome varies between runs. The splatting speed-up also came after the
+run: the table's CPU seconds are the slower code's (with it, case_000: 26.7 s CPU, 122 s wall at load 9).
+Single view (AP only, case_001, with the faster splatting, before the total bound): in-plane 0.43 / 0.51 / 0.81 mm, out-of-plane 0.05 / 1.77 /
+5.66 mm for the 108 / 83 / 79 ml fragments, 13 s CPU: one view does not see depth.
+"""
+
+
+def _mean_sd(values) -> str:
+    values = np.asarray(values, dtype=float)
+    return f"{values.mean():.2f} +- {values.std():.2f}" if len(values) else "-"
+
+
+def table(results: list[dict], names, settings: RegistrationSettings, started: str) -> str:
+    """The markdown report of ``results``."""
+    lines = ["# 3D-2D registration benchmark", "",
+             f"Run {started} on `nproc` = {os.cpu_count()} cores shared with other jobs (nice 5); load average "
+             f"during the run {min(r['load'] for r in results):.1f}-{max(r['load'] for r in results):.1f}. "
+             f"{len(results)} simulated cases ({', '.join(sorted({r['category'] for r in results}))}), views "
+             f"{' + '.join(names)}, started from the preoperative poses and the nominal geometry (C-arm placed "
+             "with 10 mm / 2 deg SD error), ground-truth labels, CT-weighted DRRs.", "",
+             f"Settings: levels {[tuple(vars(l).values()) for l in settings.levels]} (downsample, sample mm, "
+             f"population, sigma mm, sigma deg, max generations), geometry sigma {settings.geometry_sigma_mm} mm / "
+             f"{settings.geometry_sigma_deg} deg, 9-DoF refinement "
+             f"{tuple(vars(settings.refine_geometry).values()) if settings.refine_geometry else 'off'}.", "",
+             "Errors of the dislocated fragments (mean +- SD over fragments):", "",
+             "| category | fragments | translation mm | rotation deg | median mm / deg | success (<5 mm, <5 deg) "
+             "| flagged reliable |", "|---|---|---|---|---|---|---|"]
+    groups = {"all": results}
+    for category in sorted({r["category"] for r in results}):
+        groups[category] = [r for r in results if r["category"] == category]
+    for name, group in groups.items():
+        rows = [f for r in group for f in r["fragments"]]
+        success = [f["translation_mm"] < 5 and f["rotation_deg"] < 5 for f in rows]
+        lines.append(f"| {name} | {len(rows)} | {_mean_sd([f['translation_mm'] for f in rows])} | "
+                     f"{_mean_sd([f['rotation_deg'] for f in rows])} | "
+                     f"{np.median([f['translation_mm'] for f in rows]):.2f} / {np.median([f['rotation_deg'] for f in rows]):.2f} | "
+                     f"{100 * np.mean(success):.1f}% | "
+                     f"{sum(f['reliable'] for f in rows)}/{len(rows)} |")
+    rows = [f for r in results for f in r["fragments"]]
+    lines += ["", "In-plane / out-of-plane split per view (all dislocated fragments, mean +- SD):", "",
+              "| view | in-plane mm | out-of-plane mm | in-plane deg | out-of-plane deg |", "|---|---|---|---|---|"]
+    for n in names:
+        lines.append(f"| {n} | " + " | ".join(_mean_sd([f["views"][n][k] for f in rows]) for k in
+                                              ("in_plane_mm", "out_of_plane_mm", "in_plane_deg", "out_of_plane_deg")) + " |")
+    large = [f for f in rows if f["volume_ml"] >= 50]
+    small = [f for f in rows if f["volume_ml"] < 50]
+    lines += ["", "By fragment size:", "", "| fragments | n | translation mm | rotation deg |", "|---|---|---|---|",
+              f"| >= 50 ml | {len(large)} | {_mean_sd([f['translation_mm'] for f in large])} | "
+              f"{_mean_sd([f['rotation_deg'] for f in large])} |",
+              f"| < 50 ml | {len(small)} | {_mean_sd([f['translation_mm'] for f in small])} | "
+              f"{_mean_sd([f['rotation_deg'] for f in small])} |"]
+    geometry = [g for r in results for g in r["geometry_reprojection_mm"]]
+    lines += ["", f"Geometry step: mean reprojection distance of the fragment centroids, solved vs true geometry, at "
+              f"the detector: {_mean_sd(geometry)} mm.", "",
+              f"Time per registration (register_files, incl. reading and overlays): wall {_mean_sd([r['seconds'] for r in results])} s, "
+              f"CPU {_mean_sd([r['cpu_seconds'] for r in results])} s (wall is inflated by the shared machine's load; "
+              "CPU seconds are the process's own).", "",
+              "| case | fragments (label: mm / deg) | geometry mm | wall s | CPU s | load |", "|---|---|---|---|---|---|"]
+    for r in results:
+        frags = ", ".join(f"{f['label']}: {f['translation_mm']:.2f} / {f['rotation_deg']:.2f}" for f in r["fragments"])
+        lines.append(f"| {r['case']} | {frags} | {' / '.join(f'{g:.2f}' for g in r['geometry_reprojection_mm'])} | "
+                     f"{r['seconds']:.1f} | {r['cpu_seconds']:.1f} | {r['load']:.1f} |")
+    return "\n".join(lines) + "\n" + NOTES
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--cases", type=int, default=40)
+    parser.add_argument("--minutes", type=float, default=60.0, help="start no new case after this long")
+    parser.add_argument("--cached-only", action="store_true",
+                        help="register only cases already simulated (e.g. by another process), waiting for new ones")
+    parser.add_argument("--views", nargs="+", default=["ap", "inlet"])
+    parser.add_argument("--report-only", metavar="STARTED",
+                        help="rewrite registration.md from results/registration.json (STARTED: the run's start time)")
+    args = parser.parse_args()
+    settings = RegistrationSettings()
+    if args.report_only:
+        results = json.loads((ROOT / "results" / "registration.json").read_text())
+        (ROOT / "results" / "registration.md").write_text(table(results, args.views, settings, args.report_only))
+        return
+    started, deadline = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), time.time() + 60 * args.minutes
+    results, done = [], set()
+    while len(done) < args.cases and time.time() < deadline:
+        # with --cached-only, take cases as another process simulates them, until the time is up
+        pending = [k for k in range(args.cases) if k not in done and case_folder(k, False) is not None]
+        if not pending and args.cached_only:
+            time.sleep(30)
+            continue
+        k = pending[0] if pending else min(set(range(args.cases)) - done)
+        folder = case_folder(k, simulate=True)
+        done.add(k)
+        results.append(run_case(folder, settings, tuple(args.views)))
+        print(json.dumps({k: v for k, v in results[-1].items() if k != "fragments"}),
+              [(f["label"], round(f["translation_mm"], 2), round(f["rotation_deg"], 2)) for f in results[-1]["fragments"]],
+              flush=True)
+        out = ROOT / "results"
+        (out / "registration.json").write_text(json.dumps(results, indent=1) + "\n")
+        (out / "registration.md").write_text(table(results, args.views, settings, started))
+
+if __name__ == "__main__":
+    main()
