@@ -20,6 +20,21 @@ def _box(ax, groups: dict, ylabel: str, limit: float | None = None):
     ax.grid(axis="y", alpha=0.3)
 
 
+def _save(fig, path: Path, written: list) -> None:
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    written.append(path)
+
+
+def _mm_and_deg(path: Path, groups: dict, what: str, limit, width: float, written: list) -> None:
+    """Two box plots side by side: mm and deg per group (``groups``: name -> (mm list, deg list))."""
+    fig, axes = plt.subplots(1, 2, figsize=(width, 4.5))
+    _box(axes[0], {k: v[0] for k, v in groups.items()}, f"{what} (mm)", limit)
+    _box(axes[1], {k: v[1] for k, v in groups.items()}, f"{what} (deg)", limit)
+    _save(fig, path, written)
+
+
 def box_plots(rows, out) -> list[Path]:
     """planning.png (plan error per category and method), registration.png and segmentation.png in ``out``
     from the study's CSV rows (dicts); returns the files written."""
@@ -29,42 +44,25 @@ def box_plots(rows, out) -> list[Path]:
     plan = {}
     for r in good:
         if r["dislocated"]:
-            key = f"{r['category']}\n{r['method']}/{r['segmentation']}"
-            plan.setdefault(key, ([], []))
-            plan[key][0].append(r["plan_error_mm"])
-            plan[key][1].append(r["plan_error_deg"])
+            mm, deg = plan.setdefault(f"{r['category']}\n{r['method']}/{r['segmentation']}", ([], []))
+            mm.append(r["plan_error_mm"])
+            deg.append(r["plan_error_deg"])
     if plan:
-        fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
-        _box(axes[0], {k: v[0] for k, v in plan.items()}, "plan error (mm)", 5.0)
-        _box(axes[1], {k: v[1] for k, v in plan.items()}, "plan error (deg)", 5.0)
-        fig.tight_layout()
-        fig.savefig(out / "planning.png", dpi=100)
-        plt.close(fig)
-        written.append(out / "planning.png")
-    registered = {}
-    for r in good:
-        if r.get("registration_error_mm") not in (None, ""):
-            registered[(r["subject"], r["category"], r["fragment"])] = r
+        _mm_and_deg(out / "planning.png", plan, "plan error", 5.0, 12, written)
+    registered = {(r["subject"], r["category"], r["fragment"]): r for r in good
+                  if r.get("registration_error_mm") not in (None, "")}  # once per fragment, not per method
     if registered:
-        groups_mm, groups_deg = {}, {}
+        groups = {}
         for (_, category, _), r in registered.items():
-            groups_mm.setdefault(category, []).append(r["registration_error_mm"])
-            groups_deg.setdefault(category, []).append(r["registration_error_deg"])
-        fig, axes = plt.subplots(1, 2, figsize=(9, 4))
-        _box(axes[0], groups_mm, "3D-2D error (mm)")
-        _box(axes[1], groups_deg, "3D-2D error (deg)")
-        fig.tight_layout()
-        fig.savefig(out / "registration.png", dpi=100)
-        plt.close(fig)
-        written.append(out / "registration.png")
+            mm, deg = groups.setdefault(category, ([], []))
+            mm.append(r["registration_error_mm"])
+            deg.append(r["registration_error_deg"])
+        _mm_and_deg(out / "registration.png", groups, "3D-2D error", None, 9, written)
     dice = {}
     for r in good:
         dice.setdefault(r["segmentation"], {})[(r["subject"], r["category"], r["fragment"])] = r["dice"]
     if dice:
         fig, ax = plt.subplots(figsize=(5, 4))
         _box(ax, {k: list(v.values()) for k, v in dice.items()}, "Dice per fragment", 0.70)
-        fig.tight_layout()
-        fig.savefig(out / "segmentation.png", dpi=100)
-        plt.close(fig)
-        written.append(out / "segmentation.png")
+        _save(fig, out / "segmentation.png", written)
     return written
