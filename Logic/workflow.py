@@ -11,7 +11,8 @@ template, and writes into an output folder (each file atomically; other files in
 ``report.json`` keys (stable; the demo, the study and the HTML report read them):
 ``case`` {subject, category, seed}; ``segmentation`` {method, seconds, success, fragments [{label, dice,
 hausdorff_mm, hd95_mm}]}; ``planning`` {method, seconds, fragments [{label, bone, dislocated,
-error_translation_mm, error_rotation_deg}]} for the first method, and ``plans`` {method: the same} for all;
+error_translation_mm, error_rotation_deg}]} for the first method that applies, and ``plans`` {method: the
+same, or {method, skipped: why} for a method that does not apply (mirror with both innominates dislocated)};
 ``registration`` {seconds, views [names], fragments [{label, error_translation_mm, error_rotation_deg,
 error_in_plane_mm, error_out_of_plane_mm (in the first view), views {name: {in_plane_mm, out_of_plane_mm,
 in_plane_deg, out_of_plane_deg}}, reliable}]}; ``guidance`` {seconds, fragments [{label, translation_mm [3],
@@ -42,6 +43,7 @@ log = logging.getLogger(__name__)
 
 SEGMENTATIONS = ("cmf", "region-grow", "truth")
 REFERENCE_FRAGMENT = 1  # the sacrum: never dislocated in the simulated categories
+INNOMINATES = {"left_innominate", "right_innominate"}
 
 
 def read_case(case_dir) -> dict:
@@ -145,18 +147,25 @@ def run_case(case_dir, out, template, segmentation: str = "cmf", methods=("adapt
     dislocated = sorted({f["bone"] for f in case["fragments"] if f["dislocated"]}) or None
     plans = {}
     for method in methods:
+        if method == "mirror" and len(set(dislocated or ()) & INNOMINATES) > 1:
+            # Eq. (10) mirrors the intact contralateral innominate: there is none (Table 2: n/a).
+            plans[method] = {"method": method, "skipped": "both innominates dislocated", "fragments": []}
+            continue
         with timer.stage(f"planning ({method})"):
             plan_dir = plan_files(labels, template, folder / "plan" / method, method=method, overwrite=True,
                                   dislocated=dislocated)
         record = io.read_json(Path(plan_dir) / "plan.json")
         plans[method] = {"method": method, "seconds": round(timer.seconds[f"planning ({method})"], 2),
                          "fragments": plan_errors(_matrices(record["fragments"]), case)}
-    report["planning"] = plans[methods[0]]
+    planned = [m for m in methods if "skipped" not in plans[m]]
+    if not planned:
+        raise InputError(f"no planning method of {', '.join(methods)} applies to this case")
+    report["planning"] = plans[planned[0]]
     report["plans"] = plans
     if register:
         with timer.stage("registration and guidance"):
             reg_dir = register_files(labels, [(v["image"], v["geometry"]) for v in case["views"]],
-                                     folder / "registration", plan_dir=folder / "plan" / methods[0],
+                                     folder / "registration", plan_dir=folder / "plan" / planned[0],
                                      ct_path=case["folder"] / "ct.nii.gz", overwrite=True)
         record = io.read_json(Path(reg_dir) / "registration.json")
         reliable = {int(f["label"]): f.get("reliable", True) for f in record["fragments"]}
