@@ -202,12 +202,12 @@ def summary_markdown(rows, seconds: float, cases: int) -> str:
         within = np.mean([r["plan_error_mm"] < SUCCESS_MM and r["plan_error_deg"] < SUCCESS_DEG for r in sel]) if sel else 0
         lines.append(f"| {category} | {segmentation} | {method} | {len(sel)} | {_mean_sd(r['plan_error_mm'] for r in sel)} "
                      f"| {_mean_sd(r['plan_error_deg'] for r in sel)} | {100 * within:.0f}% |")
-    lines += ["", "## 3D-2D registration error, all fragments (mean +- SD)", "",
+    lines += ["", "## 3D-2D registration error, dislocated fragments (mean +- SD)", "",
               "| category | fragments | mm | deg | in-plane mm (first view) | out-of-plane mm | success (< 5 mm, < 5 deg) |",
               "|---|---|---|---|---|---|---|"]
     registered = {}
-    for r in good:
-        if r.get("registration_error_mm") not in (None, ""):
+    for r in good:  # the bones that stay are the registration's reference: their error is 0 by construction
+        if r["dislocated"] and r.get("registration_error_mm") not in (None, ""):
             registered[(r["subject"], r["category"], r["fragment"])] = r  # once per fragment, not per method
     for category in sorted({k[1] for k in registered}):
         sel = [r for k, r in registered.items() if k[1] == category]

@@ -49,8 +49,8 @@ def box_plots(rows, out) -> list[Path]:
             deg.append(r["plan_error_deg"])
     if plan:
         _mm_and_deg(out / "planning.png", plan, "plan error", 5.0, 12, written)
-    registered = {(r["subject"], r["category"], r["fragment"]): r for r in good
-                  if r.get("registration_error_mm") not in (None, "")}  # once per fragment, not per method
+    registered = {(r["subject"], r["category"], r["fragment"]): r for r in good  # once per fragment
+                  if r["dislocated"] and r.get("registration_error_mm") not in (None, "")}
     if registered:
         groups = {}
         for (_, category, _), r in registered.items():
