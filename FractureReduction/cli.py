@@ -259,6 +259,7 @@ def print_summary(report: dict) -> None:
     print("seconds: " + ", ".join(f"{k} {v:.1f}" for k, v in report["seconds"].items()))
 
 
+# name -> (help, function adding its arguments, runner)
 SUBCOMMANDS = {
     "segment": ("segment bone fragments from seed points", _setup_segment, run_segment),
     "atlas": ("generate the built-in atlas, or build an adaptive template", _setup_atlas, run_atlas),

@@ -76,3 +76,18 @@ def test_bad_input_on_the_command_line_is_one_line_and_exit_2(tmp_path):
     assert result.returncode == 2
     assert result.stderr.strip().count("\n") == 0 and "does not exist" in result.stderr
     assert "Traceback" not in result.stderr and not (tmp_path / "case").exists()
+
+
+@pytest.mark.parametrize("args, expected", [
+    (["segment", "{tmp}/no_ct.nii.gz", "{tmp}/seeds.csv", "--out", "{tmp}/out.nii.gz"], "no_ct.nii.gz"),
+    (["plan", "{tmp}/labels.nii.gz", "--out", "{tmp}/plan"], "needs a template"),
+    (["register", "{tmp}/labels.nii.gz", "--views", "a.mha", "a.json", "b.mha", "--out", "{tmp}/reg"], "one or two pairs"),
+    (["atlas", "build", "{tmp}/no_atlas", "--out", "{tmp}/template"], "does not exist"),
+    (["study", "--atlas", "builtin", "--categories", "tripartite", "--out", "{tmp}/study"], "category tripartite"),
+])
+def test_each_stage_refuses_bad_input_in_one_line_and_writes_nothing(args, expected, tmp_path, capsys):
+    before = set(tmp_path.iterdir())
+    assert main([a.format(tmp=tmp_path) for a in args]) == 2
+    message = capsys.readouterr().err.strip()
+    assert expected in message and "\n" not in message
+    assert set(tmp_path.iterdir()) == before
