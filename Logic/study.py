@@ -192,7 +192,8 @@ def summary_markdown(rows, seconds: float, cases: int) -> str:
     within 5 mm and 5 deg, registration error, segmentation accuracy and success rate."""
     good = [r for r in rows if not r.get("error")]
     failed = sorted({(r["subject"], r["category"], r["segmentation"]) for r in rows if r.get("error")})
-    lines = [f"# Leave-one-out study: {cases} cases in {seconds / 60:.1f} min on {os.cpu_count()} cores", "",
+    lines = [f"# Leave-one-out study: {cases} cases; this run took {seconds / 60:.1f} min on {os.cpu_count()} cores "
+             "(finished cases are read, not recomputed)", "",
              "## Planning error, dislocated fragments (mean +- SD)", "",
              "| category | segmentation | method | fragments | mm | deg | within 5 mm and 5 deg |", "|---|---|---|---|---|---|---|"]
     keys = sorted({(r["category"], r["segmentation"], r["method"]) for r in good})
