@@ -158,8 +158,6 @@ def run_segment(args) -> int:
 
 def run_plan(args) -> int:
     from fracture_reduction.logic.planning import plan_files
-    if args.method == "adaptive" and not args.template:
-        raise InputError("--template: the adaptive method needs a template (fracture-reduction atlas build)")
     folder = plan_files(args.labels, args.template, args.out, method=args.method, overwrite=args.overwrite,
                         dislocated=args.dislocated)
     print(f"plan written to {folder}")

@@ -859,10 +859,8 @@ def plan_files(labels_path, template_path, out_dir, method: str = "adaptive", ov
     out_dir = io.check_output(out_dir, overwrite)
     labels = io.read_image(labels_path)
     array = check_label_map(labels, str(labels_path))
-    if method not in ("adaptive", "mirror"):
-        raise InputError(f"method {method!r}: expected 'adaptive' or 'mirror'")
-    template = tm.load_template(template_path) if method == "adaptive" else None
-    result = plan(labels, template, method, dislocated, settings)
+    # plan() checks the method and loads (or asks for) the template
+    result = plan(labels, template_path if method == "adaptive" else None, method, dislocated, settings)
     for warning in result.warnings:
         log.warning("%s: %s", labels_path, warning)
     result.seconds = time.perf_counter() - started

@@ -132,17 +132,17 @@ def run_case(case_dir, out, template, segmentation: str = "cmf", methods=("adapt
     io.check_output(folder / "report.json", overwrite)
     timer = StageTimer(echo)
     labels = folder / "labels.nii.gz"
+    truth = io.read_image(case["folder"] / "labels.nii.gz")
     with timer.stage("segmentation"):
         if segmentation == "truth":
-            io.write_image(labels, io.read_image(case["folder"] / "labels.nii.gz"), overwrite=True)
+            io.write_image(labels, truth, overwrite=True)
         else:
             segment_files(case["folder"] / "ct.nii.gz", case["folder"] / "seeds.mrk.json", labels, segmentation,
                           overwrite=True)
     report = {"format": "fracture-reduction report", "case": {k: case[k] for k in ("subject", "category", "seed")},
               "template": str(template),
               "segmentation": {"method": segmentation, "seconds": round(timer.seconds["segmentation"], 2),
-                               **segmentation_scores(io.read_image(case["folder"] / "labels.nii.gz"),
-                                                     io.read_image(labels))}}
+                               **segmentation_scores(truth, io.read_image(labels))}}
     # The simulated study gives the planner the dislocated bones, as the source study did.
     dislocated = sorted({f["bone"] for f in case["fragments"] if f["dislocated"]}) or None
     plans = {}

@@ -3,6 +3,7 @@ import subprocess
 import sys
 
 import numpy as np
+import SimpleITK as sitk
 
 import pytest
 
@@ -86,6 +87,9 @@ def test_bad_input_on_the_command_line_is_one_line_and_exit_2(tmp_path):
     (["study", "--atlas", "builtin", "--categories", "tripartite", "--out", "{tmp}/study"], "category tripartite"),
 ])
 def test_each_stage_refuses_bad_input_in_one_line_and_writes_nothing(args, expected, tmp_path, capsys):
+    labels = sitk.Image(8, 8, 8, sitk.sitkUInt8)
+    labels[4, 4, 4] = 21
+    sitk.WriteImage(labels, str(tmp_path / "labels.nii.gz"))  # a valid input beside the bad one
     before = set(tmp_path.iterdir())
     assert main([a.format(tmp=tmp_path) for a in args]) == 2
     message = capsys.readouterr().err.strip()
