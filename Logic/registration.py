@@ -440,6 +440,7 @@ def solve_geometries(sample: Sampler, views, reference: list[int], moving: list[
         level = settings.refine_geometry
         with timer.stage("geometry, 9-DoF refinement"):
             body = [sample(reference, level.sample_mm)]
+            hidden = [sample(moving, max(level.sample_mm, 3.0), weighted=False)] if moving else []
             for k, (image, _) in enumerate(views):
                 fixed = _require(prepare_view(image, geometries[k], level, settings, body, identity, hidden=hidden),
                                  k, reference)
