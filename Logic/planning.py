@@ -40,6 +40,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -98,7 +99,7 @@ class Fragment:
     centroid: np.ndarray
     occupancy: SoftImage
 
-    @property
+    @cached_property  # read by the overlap test of every cost call
     def radius(self) -> float:
         """Largest distance of a sample from the centroid (mm)."""
         return float(np.sqrt(np.max(np.sum((self.points - self.centroid) ** 2, axis=1))))
@@ -652,7 +653,7 @@ class AdaptivePlanner:
             if bone not in self.by_bone:
                 continue
             fragment = self.fragments[_anchor(bone, self.by_bone[bone], self.fragments, self.contact)]
-            target = posed(template_bone(self.template, bone, None, s.width_mm), predicted[bone])
+            target = posed(self._bone_image(bone), predicted[bone])  # no shape fitted yet: the mean
             into, _ = register_fragments(target, [fragment], np.eye(4)[None], s.optimiser)
             joints = joint_points(self.template, bone, [SACRUM])
             residual = sacrum.sample(apply_transform(invert(into[0]) @ predicted[bone], joints.points))[0] - joints.gaps
