@@ -40,7 +40,6 @@ except ImportError:
 
 
 CATEGORY = "IGT"
-SEGMENTATION_METHODS = ("cmf", "region-grow")
 PLAN_METHODS = ("adaptive", "mirror")
 # Python packages the logic needs that a stock Slicer may lack (pip name -> import name)
 PYTHON_DEPENDENCIES = {"cma": "cma", "itk-elastix": "itk", "scipy": "scipy", "matplotlib": "matplotlib"}

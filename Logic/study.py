@@ -27,6 +27,7 @@ import numpy as np
 
 from fracture_reduction.logic import io
 from fracture_reduction.logic.errors import InputError
+from fracture_reduction.logic.metrics import SUCCESS_DICE, success
 from fracture_reduction.logic.simulation.fracture import CATEGORIES
 from fracture_reduction.logic.workflow import SEGMENTATIONS, run_case
 
@@ -217,16 +218,16 @@ def summary_markdown(rows, seconds: float, cases: int) -> str:
                      f"{_mean_sd(r['registration_error_deg'] for r in sel)} | "
                      f"{_mean_sd(r['registration_in_plane_mm'] for r in sel)} | "
                      f"{_mean_sd(r['registration_out_of_plane_mm'] for r in sel)} | {100 * ok:.0f}% |")
-    lines += ["", "## Segmentation", "", "| segmentation | fragments | Dice | Hausdorff mm | success (all Dice > 0.70) |",
+    lines += ["", "## Segmentation", "", f"| segmentation | fragments | Dice | Hausdorff mm | success (all Dice > {SUCCESS_DICE:.2f}) |",
               "|---|---|---|---|---|"]
     for segmentation in sorted({r["segmentation"] for r in good}):
         per_fragment = {(r["subject"], r["category"], r["fragment"]): r for r in good if r["segmentation"] == segmentation}
         per_case = {}
         for (subject, category, _), r in per_fragment.items():
-            per_case.setdefault((subject, category), []).append(r["dice"] > 0.70)
+            per_case.setdefault((subject, category), []).append(r["dice"])
         lines.append(f"| {segmentation} | {len(per_fragment)} | {_mean_sd(r['dice'] for r in per_fragment.values())} | "
                      f"{_mean_sd(r['hausdorff_mm'] for r in per_fragment.values())} | "
-                     f"{100 * np.mean([all(v) for v in per_case.values()]):.0f}% of {len(per_case)} cases |")
+                     f"{100 * np.mean([success(v) for v in per_case.values()]):.0f}% of {len(per_case)} cases |")
     lines += ["", "## Seconds per case (mean +- SD)", "", "| stage | seconds |", "|---|---|"]
     for stage in ("seconds_segmentation", "seconds_planning", "seconds_registration"):
         lines.append(f"| {stage.split('_')[1]} | {_mean_sd(r[stage] for r in good)} |")

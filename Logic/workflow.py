@@ -35,7 +35,7 @@ import numpy as np
 from fracture_reduction.logic import io
 from fracture_reduction.logic.errors import InputError
 from fracture_reduction.logic.geometry import apply_transform, invert, transform_error
-from fracture_reduction.logic.metrics import evaluate, success
+from fracture_reduction.logic.metrics import evaluate
 from fracture_reduction.logic.projection import CArmGeometry
 from fracture_reduction.logic.timing import StageTimer
 
@@ -69,10 +69,10 @@ def _matrices(entries) -> dict:
 
 def segmentation_scores(truth, labels) -> dict:
     """Dice, Hausdorff and HD95 per true fragment, and the study's success criterion."""
-    scores = evaluate(truth, labels)["fragments"]
+    scores = evaluate(truth, labels)
     fragments = [{"label": int(k), "dice": round(s["dice"], 4), "hausdorff_mm": round(s["hausdorff_mm"], 3),
-                  "hd95_mm": round(s["hd95_mm"], 3)} for k, s in sorted(scores.items())]
-    return {"fragments": fragments, "success": success({f["label"]: f["dice"] for f in fragments})}
+                  "hd95_mm": round(s["hd95_mm"], 3)} for k, s in sorted(scores["fragments"].items())]
+    return {"fragments": fragments, "success": scores["success"]}
 
 
 def plan_errors(plan: dict, case: dict) -> list[dict]:
@@ -94,24 +94,23 @@ def plan_errors(plan: dict, case: dict) -> list[dict]:
 
 def registration_errors(registered: dict, reliable: dict, case: dict) -> list[dict]:
     """Error of each fragment's registered intraoperative pose, split per view (see module doc)."""
-    directions = {v["name"]: CArmGeometry.load(v["true_geometry"]).view_direction for v in case["views"]}
-    first = case["views"][0]["name"]
+    from fracture_reduction.logic.registration import registration_error
+    names = [v["name"] for v in case["views"]]
+    directions = [CArmGeometry.load(v["true_geometry"]).view_direction for v in case["views"]]
     rows = []
     for fragment in case["fragments"]:
         label = fragment["label"]
         if label not in registered:
             continue
-        residual = registered[label] @ invert(fragment["intraoperative"])
-        centroid = apply_transform(fragment["intraoperative"], fragment["centroid_mm"])[0]
-        per_view = {name: transform_error(residual, centroid, d) for name, d in directions.items()}
-        error = per_view[first]
+        error = registration_error(registered[label], fragment["intraoperative"], fragment["centroid_mm"], directions)
+        first = error["views"][0]
         rows.append({"label": label, "error_translation_mm": round(error["translation_mm"], 3),
                      "error_rotation_deg": round(error["rotation_deg"], 3),
-                     "error_in_plane_mm": round(error["in_plane_mm"], 3),
-                     "error_out_of_plane_mm": round(error["out_of_plane_mm"], 3),
+                     "error_in_plane_mm": round(first["in_plane_mm"], 3),
+                     "error_out_of_plane_mm": round(first["out_of_plane_mm"], 3),
                      "views": {name: {k: round(e[k], 3) for k in ("in_plane_mm", "out_of_plane_mm", "in_plane_deg",
                                                                    "out_of_plane_deg")}
-                               for name, e in per_view.items()},
+                               for name, e in zip(names, error["views"])},
                      "reliable": bool(reliable.get(label, True))})
     return rows
 

@@ -9,6 +9,9 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+from fracture_reduction.logic.metrics import SUCCESS_DICE  # noqa: E402
+from fracture_reduction.logic.study import SUCCESS_MM  # noqa: E402
+
 
 def _box(ax, groups: dict, ylabel: str, limit: float | None = None):
     names = list(groups)
@@ -48,7 +51,7 @@ def box_plots(rows, out) -> list[Path]:
             mm.append(r["plan_error_mm"])
             deg.append(r["plan_error_deg"])
     if plan:
-        _mm_and_deg(out / "planning.png", plan, "plan error", 5.0, 12, written)
+        _mm_and_deg(out / "planning.png", plan, "plan error", SUCCESS_MM, 12, written)
     registered = {(r["subject"], r["category"], r["fragment"]): r for r in good  # once per fragment
                   if r["dislocated"] and r.get("registration_error_mm") not in (None, "")}
     if registered:
@@ -63,6 +66,6 @@ def box_plots(rows, out) -> list[Path]:
         dice.setdefault(r["segmentation"], {})[(r["subject"], r["category"], r["fragment"])] = r["dice"]
     if dice:
         fig, ax = plt.subplots(figsize=(5, 4))
-        _box(ax, {k: list(v.values()) for k, v in dice.items()}, "Dice per fragment", 0.70)
+        _box(ax, {k: list(v.values()) for k, v in dice.items()}, "Dice per fragment", SUCCESS_DICE)
         _save(fig, out / "segmentation.png", written)
     return written
