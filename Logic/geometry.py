@@ -241,6 +241,45 @@ def voxel_centers(image: sitk.Image, mask: np.ndarray | None = None) -> np.ndarr
     return apply_transform(index_to_physical_matrix(image), kji[:, ::-1].astype(float))
 
 
+def bounding_box(mask: np.ndarray, pad=0) -> tuple | None:
+    """Slices (z, y, x) of the smallest box holding ``mask``'s true voxels, grown by ``pad`` voxels (an
+    int or one per axis) and clipped to the array; None for an empty mask."""
+    present = [np.flatnonzero(mask.any(axis=tuple(a for a in range(mask.ndim) if a != axis)))
+               for axis in range(mask.ndim)]
+    if len(present[0]) == 0:
+        return None
+    pad = np.broadcast_to(np.asarray(pad, int), (mask.ndim,))
+    return tuple(slice(int(max(p[0] - d, 0)), int(min(p[-1] + d + 1, n)))
+                 for p, d, n in zip(present, pad, mask.shape))
+
+
+def box_image(array: np.ndarray, reference: sitk.Image, box: tuple | None = None) -> sitk.Image:
+    """``array`` (z, y, x) as an image on the part ``box`` of ``reference``'s grid (the whole grid when
+    None): spacing and direction of ``reference``, origin at the box's first voxel."""
+    image = sitk.GetImageFromArray(array)
+    image.SetSpacing(reference.GetSpacing())
+    image.SetDirection(reference.GetDirection())
+    start = [0, 0, 0] if box is None else [int(s.start) for s in box[::-1]]
+    image.SetOrigin(reference.TransformIndexToPhysicalPoint(start))
+    return image
+
+
+def moved_box(reference: sitk.Image, box: tuple, matrix, pad: int = 1) -> tuple | None:
+    """The box of ``reference``'s grid (slices z, y, x, clipped) that holds the content of ``box`` moved
+    by ``matrix`` (LPS), grown by ``pad`` voxels; None when it leaves the grid entirely."""
+    corners = np.array([[s.start if bit else s.stop - 1 for s, bit in zip(box[::-1], bits)]
+                        for bits in np.ndindex(2, 2, 2)], dtype=float)
+    moved = physical_to_continuous_index(reference, apply_transform(
+        matrix, apply_transform(index_to_physical_matrix(reference), corners)))
+    lower = np.floor(moved.min(0)).astype(int) - pad
+    upper = np.ceil(moved.max(0)).astype(int) + pad + 1
+    size = np.array(reference.GetSize())
+    lower, upper = np.maximum(lower, 0), np.minimum(upper, size)
+    if np.any(upper <= lower):
+        return None
+    return tuple(slice(int(a), int(b)) for a, b in zip(lower[::-1], upper[::-1]))
+
+
 def physical_to_continuous_index(image: sitk.Image, points) -> np.ndarray:
     """(N, 3) continuous (i, j, k) indices of LPS points, vectorised."""
     return apply_transform(invert(index_to_physical_matrix(image)), points)

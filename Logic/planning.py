@@ -51,7 +51,7 @@ from fracture_reduction.logic import io
 from fracture_reduction.logic import template as tm
 from fracture_reduction.logic.errors import InputError
 from fracture_reduction.logic.optimise import cma_minimise
-from fracture_reduction.logic.geometry import (ANATOMICAL_AXES, anatomical_terms, apply_transform,
+from fracture_reduction.logic.geometry import (ANATOMICAL_AXES, anatomical_terms, apply_transform, bounding_box, box_image,
                                                 index_to_physical_matrix, invert, mirror_matrix, resample_image,
                                                 rigid_matrix, translation_matrix, voxel_centers)
 from fracture_reduction.logic.simulation.anatomy import (BONE_NAMES, LEFT_INNOMINATE, RIGHT_INNOMINATE, SACRUM,
@@ -130,15 +130,8 @@ def fragments_of(labels: sitk.Image, sample_mm: float = 3.0, width_mm: float = 1
 def cropped_mask(labels: sitk.Image, mask: np.ndarray, margin_mm: float = 12.0) -> sitk.Image:
     """``mask`` (z, y, x) as a binary image on ``labels``' grid cropped to its box plus ``margin_mm``
     (a distance map of the whole image per fragment is wasted work)."""
-    kji = np.argwhere(mask)
-    pad = np.ceil(margin_mm / np.array(labels.GetSpacing()[::-1])).astype(int)
-    lower = np.maximum(kji.min(0) - pad, 0)
-    upper = np.minimum(kji.max(0) + pad + 1, mask.shape)
-    image = sitk.GetImageFromArray(mask[tuple(slice(a, b) for a, b in zip(lower, upper))].astype(np.uint8))
-    image.SetSpacing(labels.GetSpacing())
-    image.SetDirection(labels.GetDirection())
-    image.SetOrigin(labels.TransformIndexToPhysicalPoint([int(i) for i in lower[::-1]]))
-    return image
+    box = bounding_box(mask, pad=np.ceil(margin_mm / np.array(labels.GetSpacing()[::-1])).astype(int))
+    return box_image(mask[box].astype(np.uint8), labels, box)
 
 
 def plan_cost(target, fragments: list[Fragment], poses: np.ndarray, overlap_weight: float = 1.0,

@@ -49,7 +49,7 @@ from scipy import ndimage
 
 from fracture_reduction.logic import io
 from fracture_reduction.logic.errors import InputError
-from fracture_reduction.logic.geometry import (anatomical_terms, apply_transform, check_rigid, compose,
+from fracture_reduction.logic.geometry import (anatomical_terms, apply_transform, bounding_box, check_rigid, compose,
                                                 index_to_physical_matrix, invert, rigid_matrix, transform_error)
 from fracture_reduction.logic.optimise import cma_minimise
 from fracture_reduction.logic.planning import check_label_map
@@ -110,15 +110,6 @@ class Body:
     centroid: np.ndarray
 
 
-def _bounding_box(mask: np.ndarray) -> tuple:
-    """Slices of the smallest box holding every true voxel of a 3D mask."""
-    boxes = []
-    for axis in range(3):
-        present = np.flatnonzero(mask.any(axis=tuple(a for a in range(3) if a != axis)))
-        boxes.append(slice(int(present[0]), int(present[-1]) + 1))
-    return tuple(boxes)
-
-
 def sample_body(labels: sitk.Image, values, spacing_mm: float, ct: sitk.Image | None = None,
                 label: int | None = None) -> Body:
     """Samples of the union of label ``values``: voxel blocks of about ``spacing_mm`` each become one
@@ -128,7 +119,7 @@ def sample_body(labels: sitk.Image, values, spacing_mm: float, ct: sitk.Image | 
     inside = np.isin(sitk.GetArrayFromImage(labels), list(values))
     if not inside.any():
         raise InputError(f"label(s) {sorted(values)}: no voxels in the label map")
-    box = _bounding_box(inside)
+    box = bounding_box(inside)
     inside = inside[box]
     if ct is not None:
         contrast = hu_to_attenuation(sitk.GetArrayFromImage(ct)[box]) - hu_to_attenuation(0.0)

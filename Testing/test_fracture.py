@@ -111,12 +111,35 @@ def test_seeds_lie_deep_inside_their_fragment(simulated):
     from scipy import ndimage
     for f in case["fragments"]:
         points = case["seeds"][f["label"]]
-        assert 1 <= len(points) <= (3 if f["dislocated"] else 1)
+        # clicks spread over the fragment (1 small, up to 3 large) plus one per contact patch
+        assert 1 <= len(points) <= (3 if f["dislocated"] else 1) + 2
         depth = ndimage.distance_transform_edt(labels == f["label"], sampling=spacing[::-1])
         for point in points:
             index = np.round(physical_to_continuous_index(case["labels"], point)[0]).astype(int)[::-1]
             assert labels[tuple(index)] == f["label"]
             assert depth[tuple(index)] >= min(fracture.SEED_DEPTH_MM, depth.max()) - 1e-6
+
+
+def test_touching_fragments_get_a_seed_at_their_contact():
+    # two boxes side by side, touching over a face at x = 29.5 mm
+    image = sitk.Image([60, 30, 30], sitk.sitkUInt8)
+    left = np.zeros((30, 30, 60), bool)
+    left[5:25, 5:25, 5:30] = True
+    right = np.zeros_like(left)
+    right[5:25, 5:25, 30:55] = True
+    contact_x = 29.5
+    # a random click far from the contact (the first of the rng seeds 0-19 that gives one)
+    seed = next(k for k in range(20) if contact_x - fracture.place_seeds(
+        left, image, 1, np.random.default_rng(k))[0][0] > fracture.CONTACT_SEED_MM)
+    alone = fracture.place_seeds(left, image, 1, np.random.default_rng(seed))
+    seeds = fracture.place_seeds(left, image, 1, np.random.default_rng(seed), others=right)
+    np.testing.assert_array_equal(seeds[0], alone[0])  # the user's own click is unchanged
+    assert len(seeds) == 2
+    assert contact_x - fracture.SEED_DEPTH_MM <= seeds[1][0] < contact_x  # near the contact, in the left box
+    # boxes 3 mm apart show a gap: no extra seed
+    apart = np.zeros_like(left)
+    apart[5:25, 5:25, 33:55] = True
+    assert len(fracture.place_seeds(left, image, 1, np.random.default_rng(seed), others=apart)) == 1
 
 
 def test_gaps_left_behind_are_tissue_not_bone(simulated, subject):

@@ -11,20 +11,16 @@ person would click them. The intraoperative scene applies a random partial reduc
 from __future__ import annotations
 
 import logging
-from pathlib import Path
 
 import numpy as np
 import SimpleITK as sitk
 from scipy import ndimage
 from scipy.spatial.transform import Rotation
 
-from fracture_reduction.logic import io
 from fracture_reduction.logic.errors import InputError
-from fracture_reduction.logic.geometry import (apply_transform, invert, resample_image, rigid_matrix,
-                                                rigid_params, voxel_centers)
-from fracture_reduction.logic.simulation.anatomy import (BONE_NAMES, FRAGMENT_BASE, LEFT_INNOMINATE,
-                                                         RIGHT_INNOMINATE, SACRUM)
-from fracture_reduction.logic.simulation.atlas import load_atlas
+from fracture_reduction.logic.geometry import (apply_transform, bounding_box, box_image, invert, moved_box,
+                                                resample_image, rigid_matrix, rigid_params, voxel_centers)
+from fracture_reduction.logic.simulation.anatomy import BONE_NAMES, FRAGMENT_BASE, LEFT_INNOMINATE, RIGHT_INNOMINATE
 from fracture_reduction.logic.simulation.ct import inpaint
 
 log = logging.getLogger(__name__)
@@ -33,6 +29,9 @@ MIN_FRAGMENT_FRACTION = 0.05
 MAX_TRANSLATION_MM, MAX_ROTATION_DEG = 20.0, 15.0
 MAX_COLLISION_FRACTION = 0.002  # voxels shared with another bone, relative to the fragment
 SEED_DEPTH_MM = 4.0
+CONTACT_MM = 1.5          # fragments closer than this show no gap in the CT: they are "connected"
+CONTACT_MIN_VOXELS = 20   # a contact patch smaller than this does not get its own seed
+CONTACT_SEED_MM = 10.0    # a seed this close to a contact patch already serves it
 
 
 def check_category(category: str) -> tuple[int, int]:
@@ -70,6 +69,8 @@ def dissect(bone_mask: np.ndarray, image: sitk.Image, fragments: int, rng, max_d
     Specks a cut leaves are given to the neighbouring piece, so the pieces add up to the bone."""
     total = np.count_nonzero(bone_mask)
     points = voxel_centers(image, bone_mask)
+    box = bounding_box(bone_mask, pad=1)  # the pieces' work is done in the bone's box
+    full, bone_mask = bone_mask, bone_mask[box]
     kji = np.argwhere(bone_mask)
     for _ in range(max_draws):
         assignment = np.zeros(len(points), dtype=int)
@@ -90,7 +91,11 @@ def dissect(bone_mask: np.ndarray, image: sitk.Image, fragments: int, rng, max_d
         nearest = np.argmin(np.stack([ndimage.distance_transform_edt(~c) for c in cores]), axis=0)
         pieces = [bone_mask & (nearest == n) for n in range(fragments)]
         if all(_single_piece(p) is not None for p in pieces):
-            return sorted(pieces, key=np.count_nonzero, reverse=True)
+            placed = []
+            for piece in sorted(pieces, key=np.count_nonzero, reverse=True):
+                placed.append(np.zeros_like(full))
+                placed[-1][box] = piece
+            return placed
     raise RuntimeError(f"no admissible {fragments}-fragment dissection in {max_draws} draws")
 
 
@@ -118,21 +123,20 @@ def partial_reduction(dislocation: np.ndarray, center_preop, fraction: float, rn
     return rigid_matrix(0.5 * undo, center_preop)
 
 
-def _move_mask(mask: np.ndarray, image: sitk.Image, motion: np.ndarray) -> np.ndarray:
-    """Boolean array of ``mask`` moved by ``motion`` (LPS), on the same grid (nearest neighbour)."""
-    moving = sitk.GetImageFromArray(mask.astype(np.uint8))
-    moving.CopyInformation(image)
-    return sitk.GetArrayFromImage(resample_image(moving, motion, interpolator=sitk.sitkNearestNeighbor)) > 0
+def _move_mask(mask: np.ndarray, image: sitk.Image, motion: np.ndarray, source: tuple) -> tuple[np.ndarray, tuple | None]:
+    """``mask`` (its true voxels inside the box ``source``) moved by ``motion`` (LPS) on the same grid
+    (nearest neighbour), and the box that holds it.
 
-
-def _move_values(values: np.ndarray, image: sitk.Image, motion: np.ndarray, default: float) -> np.ndarray:
-    moving = sitk.GetImageFromArray(values.astype(np.float32))
-    moving.CopyInformation(image)
-    return sitk.GetArrayFromImage(resample_image(moving, motion, default_value=default))
-
-
-def _collides(moved: np.ndarray, others: np.ndarray, tolerance: float) -> bool:
-    return np.count_nonzero(moved & others) > tolerance * np.count_nonzero(moved)
+    Only the box the moved mask can reach is resampled: a whole-volume resampling per draw made the
+    collision-rejection loop the slowest part of a case."""
+    moved = np.zeros(mask.shape, bool)
+    target = moved_box(image, source, motion)
+    if target is not None:
+        reference = box_image(np.zeros([s.stop - s.start for s in target], np.uint8), image, target)
+        moving = box_image(mask[source].astype(np.uint8), image, source)
+        moved[target] = sitk.GetArrayFromImage(
+            resample_image(moving, motion, reference, interpolator=sitk.sitkNearestNeighbor)) > 0
+    return moved, target
 
 
 def dislocate(fragments: list[dict], static: np.ndarray, image: sitk.Image, rng, max_draws: int = 200,
@@ -141,12 +145,17 @@ def dislocate(fragments: list[dict], static: np.ndarray, image: sitk.Image, rng,
     motion under ``motion_key``, and its moved mask under ``moved``; ``static`` is everything else."""
     occupied = static.copy()
     for fragment in fragments:
+        size = np.count_nonzero(fragment["mask"])
+        source = bounding_box(fragment["mask"])
         for _ in range(max_draws):
             motion = draw(fragment) if draw else random_rigid(rng, MAX_TRANSLATION_MM, MAX_ROTATION_DEG,
                                                               fragment["centroid"])
-            moved = _move_mask(fragment["mask"], image, motion)
-            lost = np.count_nonzero(fragment["mask"]) - np.count_nonzero(moved)
-            if lost <= 0.01 * np.count_nonzero(fragment["mask"]) and not _collides(moved, occupied, tolerance):
+            moved, box = _move_mask(fragment["mask"], image, motion, source)
+            if box is None:
+                continue
+            kept = np.count_nonzero(moved[box])
+            collisions = np.count_nonzero(moved[box] & occupied[box])
+            if size - kept <= 0.01 * size and collisions <= tolerance * kept:
                 break
         else:
             raise RuntimeError(f"fragment {fragment['label']}: no collision-free motion in {max_draws} draws")
@@ -160,34 +169,42 @@ def compose_scene(ct: np.ndarray, image: sitk.Image, vacated: np.ndarray, fragme
     pasted at its moved position (soft-edged, so partial-volume edges move with the bone)."""
     spacing = image.GetSpacing()
     hole = ndimage.binary_dilation(vacated, iterations=2)
-    box = _bounding_box(hole, pad=12)
+    box = bounding_box(hole, pad=12)
     base = ct.astype(np.float32).copy()
     base[box] = inpaint(base[box], hole[box], spacing)
     alpha_total = np.zeros(ct.shape, np.float32)
     content = np.zeros(ct.shape, np.float32)
     for fragment in fragments:
-        alpha = ndimage.gaussian_filter(ndimage.binary_dilation(fragment["mask"]).astype(np.float32), 0.6)
-        moved_alpha = _move_values(alpha, image, fragment[motion_key], 0.0)
-        content += moved_alpha * _move_values(ct, image, fragment[motion_key], -1000.0)
-        alpha_total += moved_alpha
+        source = bounding_box(fragment["mask"], pad=4)  # the soft edge's reach: dilation + 4 SD
+        target = moved_box(image, source, fragment[motion_key])
+        if target is None:
+            continue
+        alpha = ndimage.gaussian_filter(ndimage.binary_dilation(fragment["mask"][source]).astype(np.float32), 0.6)
+        reference = box_image(np.zeros([s.stop - s.start for s in target], np.float32), image, target)
+        moved_alpha, moved_ct = (sitk.GetArrayFromImage(resample_image(
+            box_image(values, image, source), fragment[motion_key], reference, default_value=0.0))
+            for values in (alpha, ct[source].astype(np.float32)))
+        content[target] += moved_alpha * moved_ct
+        alpha_total[target] += moved_alpha
     alpha_total = np.clip(alpha_total, 0.0, 1.0)
     blended = base * (1.0 - alpha_total) + content
     return np.clip(np.round(blended), -1024, 3071).astype(np.int16)
 
 
-def _bounding_box(mask: np.ndarray, pad: int) -> tuple:
-    kji = np.argwhere(mask)
-    lower = np.maximum(kji.min(0) - pad, 0)
-    upper = np.minimum(kji.max(0) + pad + 1, mask.shape)
-    return tuple(slice(a, b) for a, b in zip(lower, upper))
-
-
 # --- seeds --------------------------------------------------------------------------------------
 
-def place_seeds(mask: np.ndarray, image: sitk.Image, count: int, rng) -> np.ndarray:
+def place_seeds(mask: np.ndarray, image: sitk.Image, count: int, rng, others: np.ndarray | None = None) -> np.ndarray:
     """``count`` seed points (LPS) at least SEED_DEPTH_MM inside ``mask``, spread apart like a person's
-    clicks (farthest-point choice among deep voxels); in a fragment too thin for that, its deepest voxel."""
-    depth = ndimage.distance_transform_edt(mask, sampling=image.GetSpacing()[::-1])
+    clicks (farthest-point choice among deep voxels); in a fragment too thin for that, its deepest voxel.
+
+    ``others`` (the other fragments' mask): where the fragment touches one of them (within
+    CONTACT_MM, no visible gap), one more seed as deep as possible near each contact patch unless a seed
+    is already within CONTACT_SEED_MM of it, as the study asks of a user for connected fragments
+    (section 3.1: "additional seed points may be placed at the boundaries of the fragments")."""
+    spacing = np.array(image.GetSpacing()[::-1])
+    pad = int(np.ceil(CONTACT_MM / spacing.min())) + 1
+    box = bounding_box(mask, pad=pad)
+    depth = ndimage.distance_transform_edt(mask[box], sampling=spacing)
     deep = np.argwhere(depth >= SEED_DEPTH_MM)
     if len(deep) == 0:
         deep = np.argwhere(depth >= depth.max() - 1e-6)
@@ -198,8 +215,27 @@ def place_seeds(mask: np.ndarray, image: sitk.Image, count: int, rng) -> np.ndar
             break
         candidates = np.flatnonzero(distance >= 0.7 * distance.max())
         chosen.append(deep[rng.choice(candidates)])
-    kji = np.array(chosen, dtype=float)
+    if others is not None and others[box].any():
+        chosen += _contact_seeds(mask[box], others[box], depth, spacing, chosen)
+    kji = np.array(chosen, dtype=float) + [s.start for s in box]
     return np.array([image.TransformContinuousIndexToPhysicalPoint(p[::-1].tolist()) for p in kji])
+
+
+def _contact_seeds(mask: np.ndarray, others: np.ndarray, depth: np.ndarray, spacing, chosen: list) -> list:
+    """Seeds (voxel indices in ``mask``'s box) near each patch where ``mask`` touches ``others``."""
+    gap = ndimage.distance_transform_edt(~others, sampling=spacing)
+    patches, count = ndimage.label(mask & (gap <= CONTACT_MM), structure=np.ones((3, 3, 3)))
+    sizes = np.bincount(patches.ravel(), minlength=count + 1)
+    # candidates: inside the fragment, at least half the seed depth (or its deepest voxels) below its surface
+    inner = depth >= min(SEED_DEPTH_MM / 2.0, depth.max())
+    added = []
+    for patch in np.flatnonzero(sizes[1:] >= CONTACT_MIN_VOXELS) + 1:
+        to_patch = ndimage.distance_transform_edt(patches != patch, sampling=spacing)
+        if min(to_patch[tuple(c)] for c in chosen + added) <= CONTACT_SEED_MM:
+            continue
+        candidates = np.argwhere(inner)
+        added.append(candidates[np.argmin(to_patch[inner])])
+    return added
 
 
 # --- the whole case -----------------------------------------------------------------------------
@@ -258,7 +294,8 @@ def simulate_fracture(labels: sitk.Image, ct: sitk.Image, category: str, rng) ->
     for f in fragments:
         volume_fraction = np.count_nonzero(f["moved"]) / np.count_nonzero(atlas == f["bone"])
         count = 1 if (not f["dislocated"] or volume_fraction < 0.3) else int(rng.integers(2, 4))
-        seeds[f["label"]] = place_seeds(f["moved"], labels, count, rng)
+        others = np.any([g["moved"] for g in fragments if g is not f], axis=0)
+        seeds[f["label"]] = place_seeds(f["moved"], labels, count, rng, others)
     voxel_ml = np.prod(labels.GetSpacing()) / 1e3
     return {"ct": _like(preop_ct, labels), "labels": _like(_label_array(fragments, "moved"), labels),
             "intraoperative_ct": _like(intra_ct, labels),
