@@ -21,7 +21,7 @@ Resolution: a splatted DRR is only as fine as its samples; its gradients show th
 (:func:`smoothing_px`). That smoothing is what makes GO peak at the true pose.
 
 Gradient orientation (after De Silva et al. 2016): with Gaussian-derivative gradients g_F of the
-fluoroscopy image and g_M of the DRR (same sigma), a pixel of the mask counts when |g_M| > t_M and
+fluoroscopy image and g_M of the DRR of the optimised bodies (same sigma), a pixel of the mask counts when |g_M| > t_M and
 contributes cos(2 angle) between g_F and g_M: +1 for parallel or anti-parallel edges, 0 on average for
 unrelated ones, -1 for crossing ones (so a DRR with more edges does not score higher by chance).
 GO = sum of contributions / number of mask pixels, at most 1. Mask and thresholds: the mask holds the
@@ -29,6 +29,18 @@ pixels within ``margin_mm`` of the optimised bodies' footprint (away from bodies
 |g_F| exceeds the ``fixed_percentile`` (50th) percentile there: the bone edges those bodies can explain,
 not the skin line, the table or other bones; t_M is ``moving_fraction`` (5%) of the largest |g_M| of
 the starting DRR, which drops the flat inside of the bone.
+
+What the optimised bodies are compared with: the fixed image first loses its Gaussian blur of
+``highpass_mm`` (10 mm at the bodies), so the smooth ramps of soft tissue (the body outline) carry no
+coherent gradient; then, where other bodies are held still, their DRR's gradient, scaled to the image
+by least squares (:func:`_intensity_scale`), is subtracted from g_F (the DRR is linear in the samples).
+GO thus compares a fragment's edges with the edges nothing else explains. Without these two steps a
+small fragment (15-75 ml) scored higher lying along the body outline or along the still bones' edges
+than at its true pose (case_008 of the benchmark: GO 0.27 there against 0.15 at the truth), and the
+search left a nearly correct start for poses 10-20 mm away.
+
+Run time: splatting is a numba kernel, one candidate per thread; Gaussian gradients of the DRRs then
+take most of the time.
 
 Matrices compose right to left (README): the guidance for fragment n with reference bone o is
 ``G(n) = T_3D2D(o) @ T(n) @ inverse(T_3D2D(n))``, the motion still to apply to the fragment at its
@@ -43,6 +55,7 @@ import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+import numba
 import numpy as np
 import SimpleITK as sitk
 from scipy import ndimage
@@ -78,18 +91,21 @@ class RegistrationSettings:
     """All knobs of :func:`register` (module doc). The first geometry level searches with the C-arm
     placement uncertainty (``geometry_sigma_*``) instead of the level's sigma; ``margin_mm`` bounds how
     far a body may have moved from its starting pose (it sizes the fixed-image mask around the bodies'
-    footprint); ``refine_geometry``: the level of the final 9-DoF geometry search (None: rigid C-arm
+    footprint); ``highpass_mm``: the fixed image
+    loses its Gaussian blur of this scale (soft tissue's smooth ramps, e.g. the body outline, whose
+    coherent gradients a small fragment's edges could otherwise align with); ``refine_geometry``: the level of the final 9-DoF geometry search (None: rigid C-arm
     motion only); a fragment is ``reliable`` when its own final GO is at least ``reliable_go`` and not
     below its starting GO, and its motion is inside 90% of the bound. The first ``joint_levels`` levels
     solve all moving bodies jointly, the others each body on its own. Each body's motion from its
     preoperative pose is confined to ``max_translation_mm`` / ``max_rotation_deg`` (a penalty outside;
     the range of intraoperative motion), so a fragment cannot drift onto a look-alike pose far away. ``chunk``: candidates whose DRRs are held in memory at
     once."""
-    levels: tuple = (Level(8, 3.0, 40, 4.0, 4.0, 30), Level(4, 2.0, 20, 1.0, 1.0, 30))
+    levels: tuple = (Level(8, 3.0, 40, 4.0, 4.0, 30), Level(4, 2.0, 20, 1.0, 1.0, 30), Level(2, 1.0, 12, 0.5, 0.5, 15))
     geometry_sigma_mm: float = 8.0
     geometry_sigma_deg: float = 2.0
     margin_mm: float = 15.0
     fixed_percentile: float = 50.0
+    highpass_mm: float = 10.0
     moving_fraction: float = 0.05
     refine_geometry: Level | None = None
     reliable_go: float = 0.2
@@ -108,6 +124,7 @@ class Body:
     points: np.ndarray
     weights: np.ndarray
     centroid: np.ndarray
+    spacing_mm: float = 0.0  # the largest side of the voxel blocks a sample stands for
 
 
 def sample_body(labels: sitk.Image, values, spacing_mm: float, ct: sitk.Image | None = None,
@@ -140,7 +157,7 @@ def sample_body(labels: sitk.Image, values, spacing_mm: float, ct: sitk.Image | 
     weights = total * np.prod(labels.GetSpacing())
     centroid = np.average(points, axis=0, weights=weights)
     return Body(label if label is not None else min(values), points.astype(np.float32),
-                weights.astype(np.float32), centroid)
+                weights.astype(np.float32), centroid, float(np.max(factors * np.array(labels.GetSpacing()[::-1]))))
 
 
 class Sampler:
@@ -167,31 +184,45 @@ def splat_drrs(bodies: list[Body], poses: np.ndarray, projection: np.ndarray, sh
     w / (w_h * pixel_size)^2: its attenuation spread over the pixel's back-projected area, so the
     DRR approximates line integrals. The image is as fine as the samples: smooth it by about half the
     projected sample spacing (:func:`smoothing_px`) before taking gradients."""
-    rows, cols = shape
     count = poses.shape[0]
     projection = np.broadcast_to(projection, (count, 3, 4))
-    # a one-pixel border around each image takes the corners that fall just outside, so the four
-    # bilinear corners of a sample are its index + (0, 1, width, width + 1), with no bounds test
-    width, height = cols + 2, rows + 2
-    offset = (np.arange(count, dtype=np.int64) * height * width)[:, None]
-    indices, weights = [], []
-    for index, body in enumerate(bodies):
-        # (K, 3, 4) @ pose (K, 4, 4) -> per-candidate projection of the body's points
-        combined = np.einsum("kij,kjl->kil", projection, poses[:, index]).astype(np.float32)
-        h = np.einsum("nj,kij->kin", body.points, combined[:, :, :3]) + combined[:, :, 3, None]
-        c, r = h[:, 0] / h[:, 2], h[:, 1] / h[:, 2]
-        keep = (c >= -1) & (c < cols) & (r >= -1) & (r < rows)
-        weight = (body.weights[None, :] / (h[:, 2] * pixel_size) ** 2)[keep]
-        c, r = c[keep] + 1, r[keep] + 1
-        # float32 rounding can lift c + 1 to cols + 1 exactly: keep every corner inside the border
-        c0, r0 = np.minimum(np.floor(c), cols), np.minimum(np.floor(r), rows)
-        fc, fr = c - c0, r - r0
-        first = np.broadcast_to(offset, keep.shape)[keep] + r0.astype(np.int64) * width + c0.astype(np.int64)
-        indices += [first, first + 1, first + width, first + width + 1]
-        weights += [weight * (1 - fc) * (1 - fr), weight * fc * (1 - fr), weight * (1 - fc) * fr, weight * fc * fr]
-    image = np.bincount(np.concatenate(indices), np.concatenate(weights), minlength=count * height * width)
-    image = image.reshape(count, height, width)[:, 1:-1, 1:-1]
-    return image.reshape(count, rows, cols)
+    # (K, 3, 4) @ pose (K, B, 4, 4) -> per candidate and body, the projection of the body's points
+    combined = np.einsum("kij,kbjl->kbil", projection, poses).astype(np.float32)
+    points = np.concatenate([b.points for b in bodies]).astype(np.float32)
+    weights = np.concatenate([b.weights for b in bodies]).astype(np.float32) / np.float32(pixel_size ** 2)
+    owner = np.repeat(np.arange(len(bodies), dtype=np.int64), [len(b.points) for b in bodies])
+    images = np.zeros((count, shape[0], shape[1]), np.float32)
+    _splat(points, weights, owner, combined, images)
+    return images
+
+
+@numba.njit(parallel=True, cache=True, fastmath=True)
+def _splat(points, weights, owner, combined, images):
+    """The splatting loop of :func:`splat_drrs`, one candidate per thread: each sample's four bilinear
+    corners receive w / w_h^2 (``weights`` already divided by the pixel area)."""
+    rows, cols = images.shape[1], images.shape[2]
+    for k in numba.prange(images.shape[0]):
+        for n in range(points.shape[0]):
+            m = combined[k, owner[n]]
+            x, y, z = points[n, 0], points[n, 1], points[n, 2]
+            h = m[2, 0] * x + m[2, 1] * y + m[2, 2] * z + m[2, 3]
+            c = (m[0, 0] * x + m[0, 1] * y + m[0, 2] * z + m[0, 3]) / h
+            r = (m[1, 0] * x + m[1, 1] * y + m[1, 2] * z + m[1, 3]) / h
+            if c < -1.0 or c >= cols or r < -1.0 or r >= rows:
+                continue
+            w = weights[n] / (h * h)
+            c0, r0 = int(np.floor(c)), int(np.floor(r))
+            fc, fr = c - c0, r - r0
+            if r0 >= 0:
+                if c0 >= 0:
+                    images[k, r0, c0] += w * (1 - fc) * (1 - fr)
+                if c0 + 1 < cols:
+                    images[k, r0, c0 + 1] += w * fc * (1 - fr)
+            if r0 + 1 < rows:
+                if c0 >= 0:
+                    images[k, r0 + 1, c0] += w * (1 - fc) * fr
+                if c0 + 1 < cols:
+                    images[k, r0 + 1, c0 + 1] += w * fc * fr
 
 
 def _gradients(images: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
@@ -228,7 +259,7 @@ class FixedView:
     gx: np.ndarray
     gy: np.ndarray
     mask: np.ndarray
-    background: np.ndarray | None = None
+    background_scale: float = 0.0     # image / DRR units of the still bodies' DRR taken out of gx, gy
     moving_threshold: float = 0.0
 
     def projection(self, geometry: CArmGeometry | None = None) -> np.ndarray:
@@ -267,7 +298,8 @@ def prepare_view(image: np.ndarray, geometry: CArmGeometry, level: Level, settin
     coarse = geometry.downsampled(level.downsample)
     center = np.average([apply_transform(p, b.centroid)[0] for b, p in zip(moving, poses)], axis=0,
                         weights=[b.weights.sum() for b in moving])
-    sigma = smoothing_px(level.sample_mm, coarse, center)
+    # the samples' true spacing: voxel blocks are whole voxels, so it can differ from level.sample_mm
+    sigma = smoothing_px(max(max(b.spacing_mm for b in moving), level.sample_mm), coarse, center)
     margin = settings.margin_mm * magnification(coarse, center) / coarse.pixel_size
     region = _near(_footprint(moving, poses, coarse), margin)
     if hidden:
@@ -280,21 +312,36 @@ def prepare_view(image: np.ndarray, geometry: CArmGeometry, level: Level, settin
     pad = int(np.ceil(3 * sigma))
     r0, r1 = max(rows_any[0] - pad, 0), min(rows_any[-1] + pad + 1, coarse.shape[0])
     c0, c1 = max(cols_any[0] - pad, 0), min(cols_any[-1] + pad + 1, coarse.shape[1])
+    if settings.highpass_mm:  # soft tissue's smooth ramps (the body outline) are no bone edges
+        scale_px = settings.highpass_mm * magnification(coarse, center) / coarse.pixel_size
+        binned = binned - ndimage.gaussian_filter(binned, scale_px, truncate=3.0)
     gx, gy = _gradients(binned, sigma)
     gx, gy, region = gx[r0:r1, c0:c1], gy[r0:r1, c0:c1], region[r0:r1, c0:c1]
-    magnitude = np.hypot(gx, gy)
-    mask = region & (magnitude > np.percentile(magnitude[region], settings.fixed_percentile))
-    view = FixedView(coarse, (c0, r0), (r1 - r0, c1 - c0), sigma, gx / np.maximum(magnitude, 1e-12),
-                     gy / np.maximum(magnitude, 1e-12), mask)
+    view = FixedView(coarse, (c0, r0), (r1 - r0, c1 - c0), sigma, gx, gy, region)
     if still:
-        view.background = splat_drrs(list(still), np.tile(np.eye(4), (1, len(still), 1, 1)), view.projection(),
-                                     view.shape, coarse.pixel_size)[0]
+        background = splat_drrs(list(still), np.tile(np.eye(4), (1, len(still), 1, 1)), view.projection(),
+                                view.shape, coarse.pixel_size)[0]
+        bx, by = _gradients(background, sigma)
+        view.background_scale = _intensity_scale(gx, gy, bx, by, region)
+        gx, gy = gx - view.background_scale * bx, gy - view.background_scale * by
+    magnitude = np.hypot(gx, gy)
+    view.mask = region & (magnitude > np.percentile(magnitude[region], settings.fixed_percentile))
+    view.gx, view.gy = gx / np.maximum(magnitude, 1e-12), gy / np.maximum(magnitude, 1e-12)
     drr = splat_drrs(moving, poses[None], view.projection(), view.shape, coarse.pixel_size)[0]
-    if view.background is not None:
-        drr = drr + view.background
     gxm, gym = _gradients(drr, sigma)
     view.moving_threshold = settings.moving_fraction * float(np.hypot(gxm, gym).max())
     return view
+
+
+def _intensity_scale(gx, gy, bx, by, region) -> float:
+    """Least-squares factor s of fixed-image gradients ~ s x DRR gradients, fitted where the still
+    bodies' DRR has its stronger edges (the DRR's units against the image's log-intensity)."""
+    strength = np.hypot(bx, by)
+    edges = region & (strength > np.percentile(strength[region], 50.0))
+    denominator = float(np.sum(bx[edges] ** 2 + by[edges] ** 2))
+    if denominator <= 0:
+        return 0.0
+    return max(float(np.sum(gx[edges] * bx[edges] + gy[edges] * by[edges])) / denominator, 0.0)
 
 
 def gradient_orientation(view: FixedView, drrs: np.ndarray) -> np.ndarray:
@@ -318,8 +365,6 @@ def _score(views: list[FixedView], bodies: list[Body], poses: np.ndarray, projec
         for start in range(0, poses.shape[0], chunk):
             part = slice(start, start + chunk)
             drrs = splat_drrs(bodies, poses[part], projection[part], view.shape, view.geometry.pixel_size)
-            if view.background is not None:
-                drrs += view.background[None]
             score[part] += gradient_orientation(view, drrs)
     return score / len(views)
 
@@ -520,7 +565,7 @@ def _seen(views: list) -> list[FixedView]:
 def _moved(body: Body, pose: np.ndarray) -> Body:
     """``body`` with its samples moved by ``pose``: a still body of the DRR background."""
     return Body(body.label, apply_transform(pose, body.points).astype(np.float32), body.weights,
-                apply_transform(pose, body.centroid)[0])
+                apply_transform(pose, body.centroid)[0], body.spacing_mm)
 
 
 def _judge_fragments(result: RegistrationResult, sample: Sampler, views, moving, reference, settings) -> None:
@@ -658,7 +703,7 @@ def _fragment_drr(body: Body, pose: np.ndarray, geometry: CArmGeometry, factor: 
     """Smoothed DRR of one body at ``pose`` on the ``factor``-binned detector of ``geometry``."""
     coarse = geometry.downsampled(factor)
     drr = splat_drrs([body], pose[None, None], coarse.projection_matrix, coarse.shape, coarse.pixel_size)[0]
-    sigma = smoothing_px(level.sample_mm, coarse, apply_transform(pose, body.centroid)[0])
+    sigma = smoothing_px(max(body.spacing_mm, level.sample_mm), coarse, apply_transform(pose, body.centroid)[0])
     return ndimage.gaussian_filter(drr, sigma)
 
 
