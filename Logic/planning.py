@@ -262,6 +262,15 @@ def register_in_order_of_size(target, fragments: list[Fragment], initial: np.nda
     return register_fragments(target, fragments, poses, fine, moving)
 
 
+def mirror_inapplicable(dislocated) -> str | None:
+    """Why the mirror baseline does not apply to a case whose dislocated bones (names) are
+    ``dislocated``, or None when it does: Eq. (10) mirrors the intact contralateral innominate, and with
+    both innominates dislocated there is none (the study's Table 2: n/a)."""
+    if len({"left_innominate", "right_innominate"} & set(dislocated or ())) > 1:
+        return "both innominates dislocated"
+    return None
+
+
 def plan_mirror(labels: sitk.Image, settings: OptimiserSettings = OptimiserSettings(), sample_mm: float = 3.0,
                 fragments: list[Fragment] | None = None) -> dict:
     """Mirror baseline: the fractured innominate's fragments registered to the mirrored contralateral

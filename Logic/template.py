@@ -1309,12 +1309,6 @@ def label_map(template: Template, grid: sitk.Image, v_ssm: dict | None = None, p
     return image
 
 
-def dice(a: np.ndarray, b: np.ndarray) -> float:
-    a, b = np.asarray(a, bool), np.asarray(b, bool)
-    total = a.sum() + b.sum()
-    return float(2.0 * np.logical_and(a, b).sum() / total) if total else 1.0
-
-
 # --- the built-in template ------------------------------------------------------------------------------------
 
 SHIPPED_TEMPLATE_EXCLUDES = (0,)  # Resources/template is built without subject 0, the demo's default case

@@ -43,7 +43,6 @@ log = logging.getLogger(__name__)
 
 SEGMENTATIONS = ("cmf", "region-grow", "truth")
 REFERENCE_FRAGMENT = 1  # the sacrum: never dislocated in the simulated categories
-INNOMINATES = {"left_innominate", "right_innominate"}
 
 
 def read_case(case_dir) -> dict:
@@ -120,7 +119,7 @@ def run_case(case_dir, out, template, segmentation: str = "cmf", methods=("adapt
     """Segment, plan (each of ``methods``), register and score one simulated case; write ``out`` (see
     module doc) and return the report. ``template``: a template folder; ``echo``: announce each stage
     (e.g. ``print``)."""
-    from fracture_reduction.logic.planning import plan_files
+    from fracture_reduction.logic.planning import mirror_inapplicable, plan_files
     from fracture_reduction.logic.registration import register_files
     from fracture_reduction.logic.segmentation import segment_files
     if segmentation not in SEGMENTATIONS:
@@ -146,9 +145,8 @@ def run_case(case_dir, out, template, segmentation: str = "cmf", methods=("adapt
     dislocated = sorted({f["bone"] for f in case["fragments"] if f["dislocated"]}) or None
     plans = {}
     for method in methods:
-        if method == "mirror" and len(set(dislocated or ()) & INNOMINATES) > 1:
-            # Eq. (10) mirrors the intact contralateral innominate: there is none (Table 2: n/a).
-            plans[method] = {"method": method, "skipped": "both innominates dislocated", "fragments": []}
+        if method == "mirror" and mirror_inapplicable(dislocated):
+            plans[method] = {"method": method, "skipped": mirror_inapplicable(dislocated), "fragments": []}
             continue
         with timer.stage(f"planning ({method})"):
             plan_dir = plan_files(labels, template, folder / "plan" / method, method=method, overwrite=True,

@@ -20,6 +20,7 @@ from fracture_reduction.logic.geometry import compose, invert, resample_image, r
     transform_error, voxel_centers
 from fracture_reduction.logic.simulation.anatomy import LEFT_INNOMINATE, RIGHT_INNOMINATE, SACRUM
 from fracture_reduction.logic.simulation.atlas import AtlasParameters, generate_subject, prepare_reference
+from fracture_reduction.logic.metrics import dice
 
 FAST = planning.PlanSettings(optimiser=planning.OptimiserSettings(population=24, max_generations=80),
                              pose_optimiser=planning.OptimiserSettings(population=16, sigma_mm=6.0, sigma_deg=4.0,
@@ -159,7 +160,7 @@ def test_mirror_plan_folder(case, tmp_path):
     planned = sitk.GetArrayFromImage(io.read_image(out / "planned_labels.nii.gz"))
     left = sitk.GetArrayFromImage(healthy) == LEFT_INNOMINATE
     before = sitk.GetArrayFromImage(preop)
-    assert tm.dice(np.isin(planned, [11, 12]), left) > tm.dice(np.isin(before, [11, 12]), left) + 0.1
+    assert dice(np.isin(planned, [11, 12]), left) > dice(np.isin(before, [11, 12]), left) + 0.1
     assert set(np.unique(planned)) == {0, 1, 11, 12, 21}
 
 

@@ -17,6 +17,7 @@ from fracture_reduction.logic.errors import InputError
 from fracture_reduction.logic.geometry import apply_transform, invert, rigid_matrix, transform_error, voxel_centers
 from fracture_reduction.logic.simulation import atlas as atlas_module
 from fracture_reduction.logic.simulation.anatomy import BONE_NAMES, LEFT_INNOMINATE, RIGHT_INNOMINATE, SACRUM
+from fracture_reduction.logic.metrics import dice
 
 FAST = tm.RegistrationSettings(similarity_iterations=60, bspline_iterations=60, bspline_resolutions=2, samples=2048)
 SPACING = 4.0
@@ -209,8 +210,8 @@ def test_fitting_the_ssm_to_a_member_beats_the_mean_shape(template, atlas_dir):
     points = voxel_centers(labels)
     fitted = tm.psi_at(template, bone, fit["v"], points, fit["pose"]) < 0
     mean = tm.psi_at(template, bone, None, points, fit["mean_shape_pose"]) < 0
-    assert tm.dice(fitted, truth) > tm.dice(mean, truth)
-    assert tm.dice(fitted, truth) > 0.85
+    assert dice(fitted, truth) > dice(mean, truth)
+    assert dice(fitted, truth) > 0.85
     assert np.all(np.abs(fit["v"]) <= template.shapes[bone].bounds + 1e-9)
 
 

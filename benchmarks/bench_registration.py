@@ -87,7 +87,39 @@ def run_case(folder: Path, settings: RegistrationSettings, names=("ap", "inlet")
 
 
 NOTES = """
-## Diagnosis and profile (case_000, unilateral-2, AP + inlet; measured while developing)
+## Session 3: what changed and why (the table above is this code)
+
+| version (16 cases of the first run, 39 dislocated fragments) | mean mm / deg | median mm / deg | success | CPU s |
+|---|---|---|---|---|
+| session 2 (numpy splatting, 2 levels) | 3.21 / 2.86 | 0.63 / 0.50 | 89.7% | 31.7 |
+| + numba splatting kernel (measured on case_024 only: 24.5 -> 13.3 CPU s, same search) | | | | |
+| + fixed image high-passed (6 mm), still bodies' DRR gradient subtracted | 1.23 / 0.93 | 0.60 / 0.50 | 94.9% | 13.7 |
+
+On the 7 hardest of those cases (small fragments that failed before; 17 fragments):
+
+| version | mean mm / deg | median mm / deg | success | CPU s (load ~4) |
+|---|---|---|---|---|
+| 2 levels, high-pass 10 mm | 1.22 / 1.25 | 0.91 / 0.64 | 94.1% | 13.6 |
+| 3 levels, geometry on the first two only | 1.25 / 0.99 | 1.02 / 0.75 | 100% | 26 |
+| 3 levels (third: 2x, 1.5 mm requested = 2 mm voxel blocks, smoothed as 1.5 mm) | 3.11 / 2.90 | 2.29 / 1.87 | 82.4% | 23 |
+| 3 levels (third: 2x, 1 mm samples, population 12, 15 generations): the defaults | 0.86 / 1.05 | 0.64 / 0.49 | 100% | 28 |
+
+Diagnosis of the small-fragment failures (case_008, fragment 22, 15 ml, which moved only 1.8 mm /
+1.9 deg but ended 20 mm / 14 deg off): GO at the found pose was 0.27 against 0.15 at the true pose, at
+both coarse levels. The search was right; the objective was wrong. Plotting the DRR edges over the image
+showed the found pose laying the thin fragment's long outline along the smooth ramp of the body outline
+(soft tissue, which the bone DRR does not model), and the mask holding that ramp (strong |g_F|). Two
+changes: the fixed image loses its Gaussian blur at ``highpass_mm`` before gradients, and where bodies are
+held still their DRR gradient, scaled to the image by least squares (fitted scale 1.04-1.12 here), is
+subtracted from the fixed gradient, so a fragment is scored against the edges nothing else explains (a
+first attempt that only counted the fragment's own edge pixels, but compared the composite gradient,
+still let a fragment gain by lying over the neighbours' edges). After both, GO at the true pose beats
+the found one at every level (0.386 vs 0.249 at 8x). A third pyramid level (2x binning, 1 mm samples)
+then brought the medians down; requesting 1.5 mm samples on the 1 mm CT made 2 mm voxel blocks whose
+ripple the 1.5 mm smoothing did not remove (the row with 3.11 mm), so smoothing now follows the samples'
+true block spacing (``Body.spacing_mm``).
+
+## Session 2 diagnosis and profile (case_000, unilateral-2, AP + inlet; measured while developing)
 
 | version | AP / inlet geometry reprojection mm | fragment 21 (264 ml) | fragment 22 (27 ml) | seconds |
 |---|---|---|---|---|

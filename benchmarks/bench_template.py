@@ -36,6 +36,7 @@ from fracture_reduction.logic import template as tm
 from fracture_reduction.logic.geometry import apply_transform, invert, transform_error, voxel_centers
 from fracture_reduction.logic.simulation.anatomy import BONE_NAMES, LEFT_INNOMINATE, RIGHT_INNOMINATE
 from fracture_reduction.logic.simulation.atlas import builtin_atlas, load_atlas
+from fracture_reduction.logic.metrics import dice
 
 RESULTS = Path(__file__).resolve().parent / "results" / "template.md"
 log = logging.getLogger("bench_template")
@@ -114,7 +115,7 @@ def shape_check(template: tm.Template, labels: sitk.Image, settings) -> dict:
         fit = tm.fit_to_labels(template, bone, labels, settings)
         fitted = tm.psi_at(template, bone, fit["v"], points, fit["pose"]) < 0
         mean = tm.psi_at(template, bone, None, points, fit["mean_shape_pose"]) < 0
-        result[bone] = (tm.dice(fitted, truth), tm.dice(mean, truth))
+        result[bone] = (dice(fitted, truth), dice(mean, truth))
     return result
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import SimpleITK as sitk
 
+from fracture_reduction.logic.errors import InputError
 from fracture_reduction.resources import resource_path
 
 # Healthy-atlas labels, CTPelvic1K convention.
@@ -24,7 +25,7 @@ def bone_of_fragment(label: int) -> int:
         return LEFT_INNOMINATE
     if 21 <= label <= 30:
         return RIGHT_INNOMINATE
-    raise ValueError(f"fragment label {label} is outside the PENGWIN ranges 1-10, 11-20, 21-30")
+    raise InputError(f"fragment label {label} is outside the PENGWIN ranges 1-10, 11-20, 21-30")
 
 
 def reference_labels() -> sitk.Image:
