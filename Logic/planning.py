@@ -43,6 +43,7 @@ from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
 
+import numba
 import numpy as np
 import SimpleITK as sitk
 from scipy import ndimage
@@ -72,10 +73,37 @@ class SoftImage:
         -> (K, N); ``fill`` outside the grid."""
         matrices = np.eye(4)[None] if matrices is None else matrices
         to_index = self.to_index @ matrices  # one affine per candidate: points straight to indices
-        index = np.matmul(points[None], np.swapaxes(to_index[:, :3, :3], 1, 2)) + to_index[:, None, :3, 3]
-        values = ndimage.map_coordinates(self.array, index.reshape(-1, 3)[:, ::-1].T, order=1,
-                                         mode="constant", cval=self.fill)
-        return values.reshape(len(matrices), len(points))
+        values = np.empty((len(to_index), len(points)), np.float64)
+        _sample_trilinear(self.array, np.ascontiguousarray(to_index, np.float64),
+                          np.ascontiguousarray(points, np.float64), float(self.fill), values)
+        return values
+
+
+@numba.njit(parallel=True, cache=True)
+def _sample_trilinear(array, to_index, points, fill, values):
+    """values[k, n] = ``array`` (z, y, x) at continuous index ``to_index[k] @ points[n]`` (i, j, k order),
+    trilinear inside the grid, ``fill`` outside it (``map_coordinates(order=1, mode="constant")``)."""
+    nz, ny, nx = array.shape
+    for k in numba.prange(to_index.shape[0]):
+        m = to_index[k]
+        for n in range(points.shape[0]):
+            px, py, pz = points[n, 0], points[n, 1], points[n, 2]
+            x = m[0, 0] * px + m[0, 1] * py + m[0, 2] * pz + m[0, 3]
+            y = m[1, 0] * px + m[1, 1] * py + m[1, 2] * pz + m[1, 3]
+            z = m[2, 0] * px + m[2, 1] * py + m[2, 2] * pz + m[2, 3]
+            if x < 0 or y < 0 or z < 0 or x > nx - 1 or y > ny - 1 or z > nz - 1:
+                values[k, n] = fill
+                continue
+            i, j, l = min(int(x), max(nx - 2, 0)), min(int(y), max(ny - 2, 0)), min(int(z), max(nz - 2, 0))
+            fx, fy, fz = x - i, y - j, z - l
+            i1, j1, l1 = min(i + 1, nx - 1), min(j + 1, ny - 1), min(l + 1, nz - 1)
+            c00 = array[l, j, i] + fx * (array[l, j, i1] - array[l, j, i])
+            c10 = array[l, j1, i] + fx * (array[l, j1, i1] - array[l, j1, i])
+            c01 = array[l1, j, i] + fx * (array[l1, j, i1] - array[l1, j, i])
+            c11 = array[l1, j1, i] + fx * (array[l1, j1, i1] - array[l1, j1, i])
+            c0 = c00 + fy * (c10 - c00)
+            c1 = c01 + fy * (c11 - c01)
+            values[k, n] = c0 + fz * (c1 - c0)
 
 
 def soft_occupancy(mask: sitk.Image, width_mm: float = 1.0, spacing_mm: float | None = None) -> SoftImage:
