@@ -233,6 +233,8 @@ def main() -> None:
     parser.add_argument("--cached-only", action="store_true",
                         help="register only cases already simulated (e.g. by another process), waiting for new ones")
     parser.add_argument("--views", nargs="+", default=["ap", "inlet"])
+    parser.add_argument("--resume", action="store_true",
+                        help="keep the cases already in results/registration.json and run only the others")
     parser.add_argument("--report-only", metavar="STARTED",
                         help="rewrite registration.md from results/registration.json (STARTED: the run's start time)")
     args = parser.parse_args()
@@ -243,6 +245,9 @@ def main() -> None:
         return
     started, deadline = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), time.time() + 60 * args.minutes
     results, done = [], set()
+    if args.resume:
+        results = json.loads((ROOT / "results" / "registration.json").read_text())
+        done = {int(r["case"].split("_")[1]) for r in results}
     while len(done) < args.cases and time.time() < deadline:
         # with --cached-only, take cases as another process simulates them, until the time is up
         pending = [k for k in range(args.cases) if k not in done and case_folder(k, False) is not None]
