@@ -79,12 +79,12 @@ class SoftImage:
         return values
 
 
-@numba.njit(parallel=True, cache=True)
+@numba.njit(cache=True)
 def _sample_trilinear(array, to_index, points, fill, values):
     """values[k, n] = ``array`` (z, y, x) at continuous index ``to_index[k] @ points[n]`` (i, j, k order),
     trilinear inside the grid, ``fill`` outside it (``map_coordinates(order=1, mode="constant")``)."""
     nz, ny, nx = array.shape
-    for k in numba.prange(to_index.shape[0]):
+    for k in range(to_index.shape[0]):
         m = to_index[k]
         for n in range(points.shape[0]):
             px, py, pz = points[n, 0], points[n, 1], points[n, 2]

@@ -39,8 +39,9 @@ small fragment (15-75 ml) scored higher lying along the body outline or along th
 than at its true pose (case_008 of the benchmark: GO 0.27 there against 0.15 at the truth), and the
 search left a nearly correct start for poses 10-20 mm away.
 
-Run time: splatting is a numba kernel, one candidate per thread; Gaussian gradients of the DRRs then
-take most of the time.
+Run time: splatting is a compiled loop (numba), single-threaded on purpose: the study runs one process
+per core, and a two-thread kernel beside a busy core ran at half speed. Gaussian gradients of the DRRs
+then take most of the time.
 
 Matrices compose right to left (README): the guidance for fragment n with reference bone o is
 ``G(n) = T_3D2D(o) @ T(n) @ inverse(T_3D2D(n))``, the motion still to apply to the fragment at its
@@ -196,12 +197,12 @@ def splat_drrs(bodies: list[Body], poses: np.ndarray, projection: np.ndarray, sh
     return images
 
 
-@numba.njit(parallel=True, cache=True, fastmath=True)
+@numba.njit(cache=True, fastmath=True)
 def _splat(points, weights, owner, combined, images):
-    """The splatting loop of :func:`splat_drrs`, one candidate per thread: each sample's four bilinear
-    corners receive w / w_h^2 (``weights`` already divided by the pixel area)."""
+    """The splatting loop of :func:`splat_drrs`: each sample's four bilinear corners receive w / w_h^2
+    (``weights`` already divided by the pixel area)."""
     rows, cols = images.shape[1], images.shape[2]
-    for k in numba.prange(images.shape[0]):
+    for k in range(images.shape[0]):
         for n in range(points.shape[0]):
             m = combined[k, owner[n]]
             x, y, z = points[n, 0], points[n, 1], points[n, 2]
