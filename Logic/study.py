@@ -72,11 +72,11 @@ def study_case(atlas_folder, subject: int, category: str, seed: int, template, s
     for index, segmentation in enumerate(segmentations):
         run_dir = case_root / segmentation
         try:
-            if not (case_root / "case" / "case.json").exists():
-                simulate_case(atlas_folder, subject, category, seed, case_root / "case", overwrite=True)
-            if (run_dir / "report.json").exists():
+            if (run_dir / "report.json").exists():  # finished: the case itself is not needed again
                 report = io.read_json(run_dir / "report.json")
             else:
+                if not (case_root / "case" / "case.json").exists():
+                    simulate_case(atlas_folder, subject, category, seed, case_root / "case", overwrite=True)
                 # Registration does not depend on the plan's method, nor much on the segmentation: once per case.
                 report = run_case(case_root / "case", run_dir, template, segmentation, methods, register=index == 0,
                                   overwrite=True)

@@ -5,15 +5,18 @@
 
 Simulated cases: subject k of the built-in 1 mm atlas (40 subjects, seed 0), fractured by
 ``simulate_fracture`` in category ``CATEGORIES[k % 3]`` (so every category gets a third of the cases),
-with the simulator's seed clicks (1 seed in small fragments, 2-3 in large ones). Cases are generated once
-into the cache (``$FRACTURE_REDUCTION_CACHE/segmentation-bench-v1``).
+with the simulator's seed clicks (``fracture.place_seeds``: 1 seed in small fragments, 2-3 in large ones,
+plus one near each patch where the fragment touches another without a visible gap, unless a seed is
+already within 10 mm of it). Cases are generated once into the cache
+(``$FRACTURE_REDUCTION_CACHE/segmentation-bench-v2``; v1 held the seeds before the contact seeds).
 
 Real cases: the two PENGWIN fracture CTs of ``../shared/data/pelvic-fracture-ct`` (README there): the
 three masked bone CTs are summed and a soft-tissue background is added outside the bones (a smooth field
 in 0-60 HU plus noise of SD 10 HU), cropped to the pelvis + 30 mm; fragments get PENGWIN labels
-(LI -> 11.., RI -> 21.., SA -> 1..) and each gets one seed at its deepest voxel plus, for a fragment of
-a fractured bone holding 30% of it or more, two more spread apart at least 4 mm deep (as the simulator
-clicks).
+(LI -> 11.., RI -> 21.., SA -> 1..) and each gets its seeds by the simulator's protocol,
+``fracture.place_seeds(mask, image, count, rng, others=<the other fragments>)``: 1 seed, or 2-3 for a
+fragment of a fractured bone holding 30% of it or more, at least 4 mm deep and spread apart, plus the
+contact seeds where it touches another fragment.
 
 Cases are segmented one at a time (SimpleITK's filters use every core, numpy one); the table reports
 Dice, Hausdorff distance and HD95 per fragment (mean +- SD over fragments), the success rate (cases with
@@ -34,7 +37,7 @@ import SimpleITK as sitk
 
 from fracture_reduction.logic import io, metrics
 from fracture_reduction.logic.simulation.atlas import builtin_atlas, cache_dir, load_atlas
-from fracture_reduction.logic.simulation.fracture import CATEGORIES
+from fracture_reduction.logic.simulation.fracture import CATEGORIES, place_seeds
 
 BENCH_SEED = 4
 REPO = Path(__file__).resolve().parents[1]
@@ -42,7 +45,7 @@ REAL_CT_DIR = REPO.parent / "shared" / "data" / "pelvic-fracture-ct"
 
 
 def case_folder() -> Path:
-    return cache_dir() / "segmentation-bench-v1"
+    return cache_dir() / "segmentation-bench-v2"
 
 
 def _make_case(k: int) -> str:
@@ -71,24 +74,6 @@ def simulated_cases(count: int, workers: int = 1) -> list[Path]:
         with multiprocessing.get_context("spawn").Pool(workers) as pool:
             return [Path(p) for p in pool.map(_make_case, range(count))]
     return [Path(_make_case(k)) for k in range(count)]
-
-
-def _deep_seeds(mask: np.ndarray, image: sitk.Image, count: int, rng, depth_mm: float = 4.0) -> np.ndarray:
-    """``count`` seeds (LPS) at least ``depth_mm`` inside ``mask``, spread by farthest-point choice (as the
-    simulator clicks); the first one at the fragment's deepest voxel."""
-    from scipy import ndimage
-    box = tuple(slice(max(s.start - 1, 0), s.stop + 1) for s in ndimage.find_objects(mask.astype(np.uint8))[0])
-    depth = ndimage.distance_transform_edt(mask[box], sampling=image.GetSpacing()[::-1])
-    deep = np.argwhere(depth >= min(depth_mm, depth.max()))
-    chosen = [np.array(np.unravel_index(np.argmax(depth), depth.shape))]
-    for _ in range(count - 1):
-        distance = np.min(np.linalg.norm((deep[:, None, :] - np.array(chosen)[None]) *
-                                         np.array(image.GetSpacing())[::-1], axis=2), axis=1)
-        if distance.max() < 10.0:
-            break
-        chosen.append(deep[rng.choice(np.flatnonzero(distance >= 0.7 * distance.max()))])
-    offset = np.array([s.start for s in box])
-    return np.array([image.TransformIndexToPhysicalPoint([int(v) for v in (k + offset)[::-1]]) for k in chosen])
 
 
 def real_cases() -> list[dict]:
@@ -136,8 +121,9 @@ def real_cases() -> list[dict]:
         for label, base in bones.items():
             mask = labels == label
             bone_voxels = sum(np.count_nonzero(labels == other) for other, b in bones.items() if b == base)
-            count = 3 if label in fractured and np.count_nonzero(mask) >= 0.3 * bone_voxels else 1
-            seeds[label] = _deep_seeds(mask, image, count, rng)
+            large = label in fractured and np.count_nonzero(mask) >= 0.3 * bone_voxels
+            count = int(rng.integers(2, 4)) if large else 1
+            seeds[label] = place_seeds(mask, image, count, rng, others=(labels > 0) & ~mask)
         cases.append({"name": f"real {name}", "ct": image, "labels": truth, "seeds": seeds,
                       "fractured": sorted(fractured)})
     return cases
@@ -148,15 +134,27 @@ def real_cases() -> list[dict]:
 MASKED_CT_OPTIONS = {"partial_volume_occupancy": None, "closing_mm": 5.0}
 
 
-def run_case(ct: sitk.Image, truth: sitk.Image, seeds: dict, method: str, **options) -> dict:
-    """Segment one case; per-fragment metrics and seconds (wall and CPU of this process)."""
+def run_case(ct: sitk.Image, truth: sitk.Image, seeds: dict, method: str, save=None, **options) -> dict:
+    """Segment one case; per-fragment metrics and seconds (wall and CPU of this process); with ``save``
+    (a path), the label map is written there."""
+    from fracture_reduction.logic.errors import InputError
     from fracture_reduction.logic.segmentation import segment
     wall, cpu = time.perf_counter(), time.process_time()
-    result = segment(ct, seeds, method, **options)
+    error = None
+    try:
+        result = segment(ct, seeds, method, **options)
+        labels, stages = result.labels, result.seconds
+    except InputError as failure:  # e.g. a label that comes out empty: the case fails, every fragment scores 0
+        error, stages = str(failure), {}
+        labels = sitk.Image(truth.GetSize(), sitk.sitkUInt8)
+        labels.CopyInformation(truth)
     wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
-    scores = metrics.evaluate(truth, result.labels)
-    return {"method": method, "wall_s": wall, "cpu_s": cpu, "stages": result.seconds,
-            "fragments": scores["fragments"], "success": scores["success"]}
+    if save is not None and error is None:
+        Path(save).parent.mkdir(parents=True, exist_ok=True)
+        sitk.WriteImage(labels, str(save))
+    scores = metrics.evaluate(truth, labels)
+    return {"method": method, "wall_s": wall, "cpu_s": cpu, "stages": stages, "error": error,
+            "fragments": scores["fragments"], "success": scores["success"] and error is None}
 
 
 def _mean_sd(values) -> str:
@@ -215,10 +213,23 @@ def main(argv=None) -> int:
     parser.add_argument("--workers", type=int, default=1, help="processes generating missing cases")
     parser.add_argument("--methods", default="cmf,region-grow")
     parser.add_argument("--no-real", action="store_true", help="skip the real fracture CTs")
+    parser.add_argument("--only", default="", help="comma-separated simulated case numbers (of the first --cases)")
+    parser.add_argument("--real-only", action="store_true", help="skip the simulated cases")
+    parser.add_argument("--option", action="append", default=[], metavar="NAME=VALUE",
+                        help="a CMF option (Python literal), for experiments; repeatable")
+    parser.add_argument("--save", default="", help="folder to write each label map into (diagnosis)")
     parser.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "segmentation.md"))
     args = parser.parse_args(argv)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    folders = simulated_cases(args.cases, args.workers)
+    folders = [] if args.real_only else simulated_cases(args.cases, args.workers)
+    if args.only:
+        chosen = {int(k) for k in args.only.split(",")}
+        folders = [f for k, f in enumerate(folders) if k in chosen]
+    import ast
+    cmf_options = {}
+    for item in args.option:
+        name, _, value = item.partition("=")
+        cmf_options[name.strip()] = ast.literal_eval(value.strip())
     records = []
     load_before = os.getloadavg()
     started, cpu_started = time.perf_counter(), time.process_time()
@@ -227,18 +238,21 @@ def main(argv=None) -> int:
         truth = io.read_image(folder / "labels.nii.gz")
         seeds = io.read_seeds(folder / "seeds.mrk.json")
         for method in methods:
-            record = run_case(ct, truth, seeds, method)
+            save = Path(args.save) / f"{folder.name}_{method}.nii.gz" if args.save else None
+            record = run_case(ct, truth, seeds, method, save, **(cmf_options if method == "cmf" else {}))
             record.update(name=folder.name, real=False)
             records.append(record)
             print(f"{folder.name} {method}: wall {record['wall_s']:.1f} s cpu {record['cpu_s']:.1f} s, Dice " +
                   ", ".join(f"{k} {f['dice']:.3f}" for k, f in record["fragments"].items()), flush=True)
     if not args.no_real:
         for case in real_cases():
-            variants = [(m, m, {}) for m in methods]
+            variants = [(m, m, cmf_options if m == "cmf" else {}) for m in methods]
             if "cmf" in methods:
-                variants.append(("cmf, masked-CT options", "cmf", MASKED_CT_OPTIONS))
+                variants.append(("cmf, masked-CT options", "cmf", dict(cmf_options, **MASKED_CT_OPTIONS)))
             for name, method, options in variants:
-                record = run_case(case["ct"], case["labels"], case["seeds"], method, **options)
+                save = (Path(args.save) / f"{case['name'].replace(' ', '_')}_{name.split(',')[0]}"
+                        f"{'_masked' if ',' in name else ''}.nii.gz") if args.save else None
+                record = run_case(case["ct"], case["labels"], case["seeds"], method, save, **options)
                 record.update(name=case["name"], real=True, fractured=case["fractured"], method=name)
                 records.append(record)
                 print(f"{case['name']} {method}: wall {record['wall_s']:.1f} s, Dice " +
@@ -247,7 +261,8 @@ def main(argv=None) -> int:
     lines = ["# Fragment segmentation benchmark (issue 4)", "",
              f"Machine: {os.cpu_count()} cores; load average {load_before[0]:.1f} before, {load_after[0]:.1f} "
              f"after (shared with other jobs, so wall-clock times are pessimistic; CPU seconds are this "
-             f"process's). Command: `nice -n 5 python3 benchmarks/bench_segmentation.py --cases {args.cases}`; "
+             f"process's). Command: `nice -n 5 python3 benchmarks/bench_segmentation.py "
+             f"{' '.join(argv if argv is not None else sys.argv[1:])}`; "
              f"total {time.perf_counter() - started:.0f} s wall, {time.process_time() - cpu_started:.0f} s CPU.", "",
              table(records, methods), "", "## Per case", "",
              "| case | method | wall s | CPU s | success | Dice per fragment | HD95 per fragment (mm) |",
@@ -256,7 +271,8 @@ def main(argv=None) -> int:
         lines.append(f"| {r['name']} | {r['method']} | {r['wall_s']:.1f} | {r['cpu_s']:.1f} | "
                      f"{'yes' if r['success'] else 'no'} | " +
                      ", ".join(f"{k}: {f['dice']:.3f}" for k, f in r["fragments"].items()) + " | " +
-                     ", ".join(f"{k}: {f['hd95_mm']:.1f}" for k, f in r["fragments"].items()) + " |")
+                     ", ".join(f"{k}: {f['hd95_mm']:.1f}" for k, f in r["fragments"].items()) +
+                     (f" (error: {r['error']})" if r.get("error") else "") + " |")
     text = "\n".join(lines) + "\n"
     io.write_text(args.out, text, overwrite=True)
     io.write_json(Path(args.out).with_suffix(".json"), records, overwrite=True)
