@@ -134,13 +134,13 @@ def sample_body(labels: sitk.Image, values, spacing_mm: float, ct: sitk.Image | 
     point at the block's density-weighted mean position, weighted by its attenuation x volume (the
     CT's attenuation above soft tissue inside the body, or a constant bone value without a CT). The
     mean position (not the block centre) keeps a partly filled block's point where its voxels are."""
-    inside = np.isin(sitk.GetArrayFromImage(labels), list(values))
+    inside = np.isin(sitk.GetArrayViewFromImage(labels), list(values))
     if not inside.any():
         raise InputError(f"label(s) {sorted(values)}: no voxels in the label map")
     box = bounding_box(inside)
     inside = inside[box]
     if ct is not None:
-        contrast = hu_to_attenuation(sitk.GetArrayFromImage(ct)[box]) - hu_to_attenuation(0.0)
+        contrast = hu_to_attenuation(sitk.GetArrayViewFromImage(ct)[box]) - hu_to_attenuation(0.0)
         density = np.where(inside, np.maximum(contrast, 0.1 * BONE_ATTENUATION), 0.0)
     else:
         density = inside * BONE_ATTENUATION
@@ -347,14 +347,70 @@ def _intensity_scale(gx, gy, bx, by, region) -> float:
 
 def gradient_orientation(view: FixedView, drrs: np.ndarray) -> np.ndarray:
     """GO similarity (K,) of DRRs (K, rows, cols) (on the view's ROI) against a prepared fixed view
-    (module doc)."""
-    gx, gy = _gradients(drrs, view.sigma_px)
-    gx, gy = gx[:, view.mask], gy[:, view.mask]
-    magnitude2 = gx ** 2 + gy ** 2
-    dot = gx * view.gx[view.mask] + gy * view.gy[view.mask]
-    # cos(2 angle) = 2 cos^2 - 1: +1 for parallel or anti-parallel edges, 0 on average for unrelated ones
-    cos2 = np.where(magnitude2 > view.moving_threshold ** 2, 2 * dot ** 2 / np.maximum(magnitude2, 1e-30) - 1, 0.0)
-    return cos2.sum(axis=1) / max(int(view.mask.sum()), 1)
+    (module doc). The same Gaussian-derivative gradients as :func:`_gradients` (reflected borders), fused
+    with the GO sum in one pass per DRR and evaluated only at the mask's pixels."""
+    smooth, derivative = _gaussian_taps(view.sigma_px)
+    rows, cols = np.nonzero(view.mask)
+    scores = np.zeros(len(drrs))
+    _go_kernel(np.ascontiguousarray(drrs, dtype=np.float32), smooth, derivative, rows.astype(np.int64),
+               cols.astype(np.int64), view.gx[rows, cols].astype(np.float32), view.gy[rows, cols].astype(np.float32),
+               np.float32(view.moving_threshold ** 2), scores)
+    return scores / max(len(rows), 1)
+
+
+def _gaussian_taps(sigma: float, truncate: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
+    """Correlation taps (2h + 1,) of a unit Gaussian and of its first derivative (as scipy's
+    ``gaussian_filter1d(..., truncate=3)``: radius h = int(truncate sigma + 0.5))."""
+    radius = int(truncate * sigma + 0.5)
+    x = np.arange(-radius, radius + 1, dtype=np.float64)
+    phi = np.exp(-0.5 * x ** 2 / sigma ** 2)
+    phi /= phi.sum()
+    return phi.astype(np.float32), (x / sigma ** 2 * phi).astype(np.float32)
+
+
+@numba.njit(cache=True, fastmath=True)
+def _go_kernel(drrs, smooth, derivative, rows, cols, fixed_gx, fixed_gy, threshold2, scores):
+    """For each DRR: pad it by reflection (scipy.ndimage's "reflect" border), smooth across rows (for gx)
+    and across columns (for gy), take the derivative taps at the mask pixels only, and add cos(2 angle)
+    to the fixed unit gradient where |g|^2 exceeds ``threshold2``. Separable: gx = d/dcol (G_row * I),
+    gy = d/drow (G_col * I); the inner loops run along contiguous rows."""
+    count, height, width = drrs.shape
+    taps = smooth.shape[0]
+    radius = taps // 2
+    padded = np.empty((height + 2 * radius, width + 2 * radius), np.float32)
+    along_rows = np.empty((height, width + 2 * radius), np.float32)   # padded columns, for gx
+    along_cols = np.empty((height + 2 * radius, width), np.float32)   # padded rows, for gy
+    for k in range(count):
+        for r in range(height + 2 * radius):
+            source_r = min(max(r - radius, -(r - radius) - 1), 2 * height - (r - radius) - 1)
+            for c in range(width + 2 * radius):
+                source_c = min(max(c - radius, -(c - radius) - 1), 2 * width - (c - radius) - 1)
+                padded[r, c] = drrs[k, source_r, source_c]
+        along_rows[:] = 0.0
+        along_cols[:] = 0.0
+        for r in range(height):
+            for t in range(taps):
+                w = smooth[t]
+                for c in range(width + 2 * radius):
+                    along_rows[r, c] += w * padded[r + t, c]
+        for r in range(height + 2 * radius):
+            for t in range(taps):
+                w = smooth[t]
+                for c in range(width):
+                    along_cols[r, c] += w * padded[r, c + t]
+        total = 0.0
+        for n in range(rows.shape[0]):
+            r, c = rows[n], cols[n]
+            gx = np.float32(0.0)
+            gy = np.float32(0.0)
+            for t in range(taps):
+                gx += derivative[t] * along_rows[r, c + t]
+                gy += derivative[t] * along_cols[r + t, c]
+            magnitude2 = gx * gx + gy * gy
+            if magnitude2 > threshold2 and magnitude2 > 1e-30:
+                dot = gx * fixed_gx[n] + gy * fixed_gy[n]
+                total += 2.0 * dot * dot / magnitude2 - 1.0
+        scores[k] = total
 
 
 def _score(views: list[FixedView], bodies: list[Body], poses: np.ndarray, projections, chunk: int) -> np.ndarray:
