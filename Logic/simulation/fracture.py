@@ -290,14 +290,17 @@ def simulate_fracture(labels: sitk.Image, ct: sitk.Image, category: str, rng) ->
     preop = [dict(f, mask=f["moved"]) for f in moving]
     intra_ct = compose_scene(preop_ct, labels, np.any([f["moved"] for f in moving], axis=0), preop,
                              "intraoperative")
+    # Seeds go where the truth shows each fragment: where moved fragments overlap (the collision
+    # tolerance), the label map gives the voxels to the later one, and a seed there would contradict it.
+    visible = _label_array(fragments, "moved")
     seeds = {}
     for f in fragments:
-        volume_fraction = np.count_nonzero(f["moved"]) / np.count_nonzero(atlas == f["bone"])
+        own = visible == f["label"]
+        volume_fraction = np.count_nonzero(own) / np.count_nonzero(atlas == f["bone"])
         count = 1 if (not f["dislocated"] or volume_fraction < 0.3) else int(rng.integers(2, 4))
-        others = np.any([g["moved"] for g in fragments if g is not f], axis=0)
-        seeds[f["label"]] = place_seeds(f["moved"], labels, count, rng, others)
+        seeds[f["label"]] = place_seeds(own, labels, count, rng, (visible > 0) & ~own)
     voxel_ml = np.prod(labels.GetSpacing()) / 1e3
-    return {"ct": _like(preop_ct, labels), "labels": _like(_label_array(fragments, "moved"), labels),
+    return {"ct": _like(preop_ct, labels), "labels": _like(visible, labels),
             "intraoperative_ct": _like(intra_ct, labels),
             "intraoperative_labels": _like(_label_array(fragments, "intra_mask"), labels),
             "seeds": seeds,
