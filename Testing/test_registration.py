@@ -126,6 +126,30 @@ def test_population_drrs_equal_one_by_one(phantom):
         np.testing.assert_allclose(together[k], single, rtol=1e-5, atol=1e-7)
 
 
+def test_fused_gradient_orientation_equals_the_scipy_formula():
+    # GO written out with scipy's Gaussian-derivative filters (reflected borders) and numpy, on random
+    # DRRs, a random mask reaching the image border, and a moving-gradient threshold that removes some pixels
+    from scipy import ndimage
+    rng = np.random.default_rng(3)
+    drrs = ndimage.gaussian_filter(rng.random((7, 41, 57)), (0, 1.5, 1.5)).astype(np.float32)
+    mask = rng.random((41, 57)) > 0.6
+    fixed = rng.normal(size=(2, 41, 57))
+    fixed /= np.hypot(*fixed)
+    sigma = 1.7
+
+    def gradient(axis):  # d/d(axis) of the image smoothed along the other axis
+        other = -1 if axis == -2 else -2
+        smooth = ndimage.gaussian_filter1d(drrs.astype(float), sigma, axis=other, truncate=3.0)
+        return ndimage.gaussian_filter1d(smooth, sigma, axis=axis, order=1, truncate=3.0)[:, mask]
+
+    gx, gy = gradient(-1), gradient(-2)
+    threshold = np.percentile(np.hypot(gx, gy), 20)
+    cos2 = 2 * (gx * fixed[0][mask] + gy * fixed[1][mask]) ** 2 / (gx ** 2 + gy ** 2) - 1
+    expected = np.where(gx ** 2 + gy ** 2 > threshold ** 2, cos2, 0.0).sum(axis=1) / mask.sum()
+    view = reg.FixedView(None, (0, 0), mask.shape, sigma, fixed[0], fixed[1], mask, moving_threshold=threshold)
+    np.testing.assert_allclose(reg.gradient_orientation(view, drrs), expected, atol=2e-6)
+
+
 def test_gradient_orientation_peaks_at_the_true_pose(phantom):
     ct, labels = phantom
     geometry = nominal_view("ap", (0.0, 0.0, 0.0), shape=(128, 128), pixel_size_mm=1.8)
