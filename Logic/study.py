@@ -204,6 +204,22 @@ def summary_markdown(rows, seconds: float, cases: int) -> str:
         within = np.mean([r["plan_error_mm"] < SUCCESS_MM and r["plan_error_deg"] < SUCCESS_DEG for r in sel]) if sel else 0
         lines.append(f"| {category} | {segmentation} | {method} | {len(sel)} | {_mean_sd(r['plan_error_mm'] for r in sel)} "
                      f"| {_mean_sd(r['plan_error_deg'] for r in sel)} | {100 * within:.0f}% |")
+    # How much of the plan error the segmentation brings: the same table split by the case's outcome
+    case_dice = {}
+    for r in good:
+        case_dice.setdefault((r["subject"], r["category"], r["segmentation"]), {})[r["fragment"]] = r["dice"]
+    segmented = {case: success(dice) for case, dice in case_dice.items()}
+    lines += ["", "### ... split by the case's segmentation (success: every fragment Dice > "
+              f"{SUCCESS_DICE:.2f})", "",
+              "| category | segmentation | method | successful cases: fragments, mm, deg | failed cases: fragments, mm, deg |",
+              "|---|---|---|---|---|"]
+    for category, segmentation, method in keys:
+        cells = []
+        for outcome in (True, False):
+            sel = [r for r in good if (r["category"], r["segmentation"], r["method"]) == (category, segmentation, method)
+                   and r["dislocated"] and segmented[(r["subject"], r["category"], r["segmentation"])] == outcome]
+            cells.append(f"{len(sel)}, {_mean_sd(r['plan_error_mm'] for r in sel)}, {_mean_sd(r['plan_error_deg'] for r in sel)}")
+        lines.append(f"| {category} | {segmentation} | {method} | {cells[0]} | {cells[1]} |")
     lines += ["", "## 3D-2D registration error, dislocated fragments (mean +- SD)", "",
               "| category | fragments | mm | deg | in-plane mm (first view) | out-of-plane mm | success (< 5 mm, < 5 deg) |",
               "|---|---|---|---|---|---|---|"]

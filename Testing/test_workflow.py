@@ -83,6 +83,13 @@ def test_summary_gives_mean_sd_and_the_fraction_within_5_mm():
     line = next(l for l in text.splitlines() if l.startswith("| unilateral-2 | truth | adaptive"))
     assert "| 2 | 4.00 +- 2.00 |" in line and line.endswith("50% |")
     assert "100% of 2 cases" in text
+    # a failed segmentation (a fragment at Dice 0.5) puts its case's plan error in the split table's last column
+    failed = fake_report(1, "unilateral-2", 6.0)
+    failed["segmentation"]["fragments"][1]["dice"] = 0.5
+    text = summary_markdown(report_rows(fake_report(0, "unilateral-2", 2.0)) + report_rows(failed), 60.0, 2)
+    assert ("| unilateral-2 | truth | adaptive | 1, 2.00 +- 0.00, 1.00 +- 0.00 | 1, 6.00 +- 0.00, 1.00 +- 0.00 |"
+            in text.splitlines())
+    assert "50% of 2 cases" in text
 
 
 def test_study_on_dask_resumes_finished_cases_and_records_failures(tmp_path):
