@@ -144,6 +144,12 @@ sampling the bodies (np.unique over 3D block keys) took ~10% and is now keyed in
 code the geometry step is ~55% of the time (the reference bones are ~68k samples at 2 mm), the Gaussian
 gradients ~15%.
 
+2026-12-15, after the three-level pyramid and the numba splat: on the demo case (AP + inlet) the four
+scipy Gaussian passes per DRR and GO's numpy temporaries took 12 of 24 CPU s. They are now one numba kernel
+(reflect-padded separable smoothing, derivative taps at the mask pixels only, GO summed in the same pass;
+the same scores to 4e-8): 24.1 -> 18.0 CPU s per registration, splatting now ~2/3 of the remainder.
+The 40-case table above predates it.
+
 ## Changes after this run (not yet in the table above)
 
 The run above used a motion bound per pyramid level (30 mm / 20 deg from where each level starts), so a
