@@ -261,7 +261,7 @@ def main(argv=None) -> int:
     lines = ["# Fragment segmentation benchmark (issue 4)", "",
              f"Machine: {os.cpu_count()} cores; load average {load_before[0]:.1f} before, {load_after[0]:.1f} "
              f"after (shared with other jobs, so wall-clock times are pessimistic; CPU seconds are this "
-             f"process's). Command: `nice -n 5 python3 benchmarks/bench_segmentation.py "
+             f"process's). Command: `python3 benchmarks/bench_segmentation.py "
              f"{' '.join(argv if argv is not None else sys.argv[1:])}`; "
              f"total {time.perf_counter() - started:.0f} s wall, {time.process_time() - cpu_started:.0f} s CPU.", "",
              table(records, methods), "", "## Per case", "",
