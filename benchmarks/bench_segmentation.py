@@ -26,6 +26,7 @@ every fragment Dice > 0.70), and seconds per case (wall clock and this process's
 from __future__ import annotations
 
 import argparse
+import ast
 import multiprocessing
 import os
 import sys
@@ -225,7 +226,6 @@ def main(argv=None) -> int:
     if args.only:
         chosen = {int(k) for k in args.only.split(",")}
         folders = [f for k, f in enumerate(folders) if k in chosen]
-    import ast
     cmf_options = {}
     for item in args.option:
         name, _, value = item.partition("=")
