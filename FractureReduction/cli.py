@@ -121,6 +121,8 @@ def _setup_study(parser):
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--scheduler", help="address of a running Dask scheduler (default: a local cluster)")
     parser.add_argument("--workers", type=int, help="local cluster workers (default: one per core)")
+    parser.add_argument("--finished-only", action="store_true",
+                        help="compute nothing: summarise the cases already finished in --out")
     parser.add_argument("--out", required=True, help="study folder (an existing one is resumed)")
 
 
@@ -191,7 +193,7 @@ def run_study(args) -> int:
     from fracture_reduction.logic.study import run_study as study
     folder = study(args.out, atlas=args.atlas, categories=args.categories, methods=args.methods,
                    segmentations=args.segmentation, subjects=args.subjects, seed=args.seed, scheduler=args.scheduler,
-                   workers=args.workers)
+                   workers=args.workers, finished_only=args.finished_only)
     print((folder / "summary.md").read_text())
     return 0
 

@@ -126,11 +126,14 @@ def _client(scheduler, workers: int | None):
 
 
 def run_study(out, atlas="builtin", categories=tuple(CATEGORIES), methods=METHODS, segmentations=("cmf",),
-              subjects=None, seed: int = 0, scheduler: str | None = None, workers: int | None = None) -> Path:
+              subjects=None, seed: int = 0, scheduler: str | None = None, workers: int | None = None,
+              finished_only: bool = False) -> Path:
     """Run (or resume) the leave-one-out study into the folder ``out``; return it.
 
     ``atlas``: an atlas folder or ``"builtin"``; ``subjects``: atlas positions to hold out (default all);
-    ``scheduler``: a running Dask scheduler's address (default: a local cluster, one worker per core)."""
+    ``scheduler``: a running Dask scheduler's address (default: a local cluster, one worker per core);
+    ``finished_only``: compute nothing, summarise the cases whose reports exist (a study still running
+    elsewhere, or one stopped part-way)."""
     from dask.distributed import as_completed
     from fracture_reduction.logic.simulation.atlas import builtin_atlas, load_atlas
     categories = check_choices(categories, tuple(CATEGORIES), "category")
@@ -145,27 +148,37 @@ def run_study(out, atlas="builtin", categories=tuple(CATEGORIES), methods=METHOD
     if bad:
         raise InputError(f"--subjects {bad}: out of range (the atlas has subjects 0-{count - 1})")
     started = time.perf_counter()
-    # Templates first, one after another: they share the pairwise-registration cache.
-    templates = {s: study_template(atlas, s, out) for s in subjects}
-    client, cluster = _client(scheduler, workers)
-    try:
-        futures = [client.submit(study_case, str(atlas_folder), s, c, seed, str(templates[s]), segmentations, methods,
-                                 str(out / "cases" / f"{s:03d}_{c}"), key=f"case-{s}-{c}", pure=False)
-                   for s in subjects for c in categories]
-        rows = []
-        for done, future in enumerate(as_completed(futures), 1):
-            case_rows = future.result()
-            rows += case_rows
-            failed = any(r.get("error") for r in case_rows)
-            log.info("study: %d/%d cases done%s", done, len(futures), " (failed)" if failed else "")
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
+    cases = [(s, c, out / "cases" / f"{s:03d}_{c}") for s in subjects for c in categories]
+    rows = []
+    if finished_only:
+        summarised = 0
+        for _, _, case_root in cases:
+            reports = [case_root / g / "report.json" for g in segmentations if (case_root / g / "report.json").exists()]
+            summarised += bool(reports)
+            for path in reports:
+                rows += report_rows(io.read_json(path))
+    else:
+        # Templates first, one after another: they share the pairwise-registration cache.
+        templates = {s: study_template(atlas, s, out) for s in subjects}
+        client, cluster = _client(scheduler, workers)
+        try:
+            futures = [client.submit(study_case, str(atlas_folder), s, c, seed, str(templates[s]), segmentations,
+                                     methods, str(case_root), key=f"case-{s}-{c}", pure=False)
+                       for s, c, case_root in cases]
+            for done, future in enumerate(as_completed(futures), 1):
+                case_rows = future.result()
+                rows += case_rows
+                failed = any(r.get("error") for r in case_rows)
+                log.info("study: %d/%d cases done%s", done, len(futures), " (failed)" if failed else "")
+        finally:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+        summarised = len(cases)
     rows.sort(key=lambda r: (r["subject"], r["category"], r.get("method") or "", r["segmentation"],
                              r.get("fragment") or 0))
     write_results(out / "results.csv", rows)
-    io.write_text(out / "summary.md", summary_markdown(rows, time.perf_counter() - started, len(futures)),
+    io.write_text(out / "summary.md", summary_markdown(rows, time.perf_counter() - started, summarised, len(cases)),
                   overwrite=True)
     try:
         from fracture_reduction.widgets.study_plots import box_plots
@@ -188,12 +201,14 @@ def _mean_sd(values) -> str:
     return "-" if not len(values) else f"{values.mean():.2f} +- {values.std():.2f}"
 
 
-def summary_markdown(rows, seconds: float, cases: int) -> str:
-    """Table-2-style summary: plan error per category and method (dislocated fragments), the fraction
-    within 5 mm and 5 deg, registration error, segmentation accuracy and success rate."""
+def summary_markdown(rows, seconds: float, cases: int, selected: int | None = None) -> str:
+    """Table-2-style summary of ``cases`` cases (of ``selected``, when only the finished ones are summarised):
+    plan error per category and method (dislocated fragments), the fraction within 5 mm and 5 deg,
+    registration error, segmentation accuracy and success rate."""
     good = [r for r in rows if not r.get("error")]
     failed = sorted({(r["subject"], r["category"], r["segmentation"]) for r in rows if r.get("error")})
-    lines = [f"# Leave-one-out study: {cases} cases; this run took {seconds / 60:.1f} min on {os.cpu_count()} cores "
+    of = f" (the finished ones of {selected} selected)" if selected is not None and selected != cases else ""
+    lines = [f"# Leave-one-out study: {cases} cases{of}; this run took {seconds / 60:.1f} min on {os.cpu_count()} cores "
              "(finished cases are read, not recomputed)", "",
              "## Planning error, dislocated fragments (mean +- SD)", "",
              "| category | segmentation | method | fragments | mm | deg | within 5 mm and 5 deg |", "|---|---|---|---|---|---|---|"]

@@ -119,3 +119,11 @@ def test_study_on_dask_resumes_finished_cases_and_records_failures(tmp_path):
     summary = (out / "summary.md").read_text()
     assert "Failed runs (1)" in summary and "| unilateral-2 | truth | adaptive | 1 | 1.50 +- 0.00" in summary
     assert (out / "planning.png").exists()
+    # finished_only: no cluster, nothing computed; only the finished case is summarised
+    (out / "cases" / "001_unilateral-2" / "truth.error.txt").unlink()
+    run_study(out, atlas=atlas, categories="unilateral-2", methods="adaptive", segmentations="truth",
+              finished_only=True)
+    with open(out / "results.csv") as handle:
+        assert {r["subject"] for r in csv.DictReader(handle)} == {"0"}
+    assert not (out / "cases" / "001_unilateral-2" / "truth.error.txt").exists()  # case 1 was not tried again
+    assert "1 cases (the finished ones of 2 selected)" in (out / "summary.md").read_text()
