@@ -127,6 +127,10 @@ class Fragment:
     centroid: np.ndarray
     occupancy: SoftImage
 
+    @property
+    def volume_ml(self) -> float:
+        return self.weight * len(self.points)
+
     @cached_property  # read by the overlap test of every cost call
     def radius(self) -> float:
         """Largest distance of a sample from the centroid (mm)."""
@@ -550,6 +554,7 @@ class PlanSettings:
     tolerance: float = 1e-3
     contact_mm: float = 6.0
     min_contact_ml: float = 1.0
+    min_fragment_ml: float = 1.0  # smaller fragments are left in place, with a warning
     joint_rms_mm: float = 2.5  # detect(): a sacroiliac facet further off than this is dislocated
     joints: bool = True  # refine the dislocated bones' SPM poses at their joints (refine_at_joints)
     joint_prior_mm: float = 2.0
@@ -634,10 +639,16 @@ class AdaptivePlanner:
         lacking = [f.label for f in fragments if f.bone not in template.bones]
         if lacking:
             self.warnings.append(f"fragments {lacking}: their bone is not in the template; left in place")
-        self.fragments = [f for f in fragments if f.bone in template.bones]
+        # a speck (a segmentation that kept little more than its seed) has no shape to fit a bone to
+        specks = [f.label for f in fragments if f.bone in template.bones and f.volume_ml < settings.min_fragment_ml]
+        if specks:
+            self.warnings.append(f"fragments {specks}: smaller than {settings.min_fragment_ml:g} mL, too small to "
+                                 f"plan; left in place")
+        self.fragments = [f for f in fragments if f.bone in template.bones and f.label not in specks]
         if not self.fragments:
             raise InputError("label map: no fragment of a bone the template models")
-        self.skipped = [f for f in fragments if f.bone not in template.bones]
+        planned = {f.label for f in self.fragments}
+        self.skipped = [f for f in fragments if f.label not in planned]
         self.by_bone = {}
         for index, fragment in enumerate(self.fragments):
             self.by_bone.setdefault(fragment.bone, []).append(index)

@@ -220,6 +220,14 @@ def test_nothing_to_reduce_is_a_warning_with_an_identity_plan(healthy, template)
     result = planning.plan(image, template, "adaptive", dislocated=[], settings=FAST)
     assert any("nothing to reduce" in w for w in result.warnings)
     assert all(np.allclose(m, np.eye(4)) for m in result.matrices.values())
+    # a one-voxel "fragment" (a segmentation that kept only its seed) is named and left in place
+    speck = pengwin.copy()
+    speck[tuple(np.argwhere(labels == LEFT_INNOMINATE)[0])] = 12
+    image = sitk.GetImageFromArray(speck.astype(np.uint8))
+    image.CopyInformation(healthy)
+    result = planning.plan(image, template, "adaptive", dislocated=[], settings=FAST)
+    assert any("fragments [12]: smaller than 1 mL" in w for w in result.warnings), result.warnings
+    np.testing.assert_allclose(result.matrices[12], np.eye(4))
 
 
 def test_sacral_midline_plane_of_a_symmetric_object():
