@@ -153,7 +153,7 @@ def run_study(out, atlas="builtin", categories=tuple(CATEGORIES), methods=METHOD
     if finished_only:
         summarised = 0
         for _, _, case_root in cases:
-            reports = [case_root / g / "report.json" for g in segmentations if (case_root / g / "report.json").exists()]
+            reports = [path for path in (case_root / g / "report.json" for g in segmentations) if path.exists()]
             summarised += bool(reports)
             for path in reports:
                 rows += report_rows(io.read_json(path))
@@ -213,6 +213,10 @@ def summary_markdown(rows, seconds: float, cases: int, selected: int | None = No
              "## Planning error, dislocated fragments (mean +- SD)", "",
              "| category | segmentation | method | fragments | mm | deg | within 5 mm and 5 deg |", "|---|---|---|---|---|---|---|"]
     keys = sorted({(r["category"], r["segmentation"], r["method"]) for r in good})
+    case_dice = {}  # (subject, category, segmentation) -> {fragment: Dice}, once per fragment, not per method
+    for r in good:
+        case_dice.setdefault((r["subject"], r["category"], r["segmentation"]), {})[r["fragment"]] = r["dice"]
+    segmented = {case: success(dice) for case, dice in case_dice.items()}
     for category, segmentation, method in keys:
         sel = [r for r in good if (r["category"], r["segmentation"], r["method"]) == (category, segmentation, method)
                and r["dislocated"]]
@@ -220,10 +224,6 @@ def summary_markdown(rows, seconds: float, cases: int, selected: int | None = No
         lines.append(f"| {category} | {segmentation} | {method} | {len(sel)} | {_mean_sd(r['plan_error_mm'] for r in sel)} "
                      f"| {_mean_sd(r['plan_error_deg'] for r in sel)} | {100 * within:.0f}% |")
     # How much of the plan error the segmentation brings: the same table split by the case's outcome
-    case_dice = {}
-    for r in good:
-        case_dice.setdefault((r["subject"], r["category"], r["segmentation"]), {})[r["fragment"]] = r["dice"]
-    segmented = {case: success(dice) for case, dice in case_dice.items()}
     lines += ["", "### ... split by the case's segmentation (success: every fragment Dice > "
               f"{SUCCESS_DICE:.2f})", "",
               "| category | segmentation | method | successful cases: fragments, mm, deg | failed cases: fragments, mm, deg |",
@@ -253,12 +253,10 @@ def summary_markdown(rows, seconds: float, cases: int, selected: int | None = No
               "|---|---|---|---|---|"]
     for segmentation in sorted({r["segmentation"] for r in good}):
         per_fragment = {(r["subject"], r["category"], r["fragment"]): r for r in good if r["segmentation"] == segmentation}
-        per_case = {}
-        for (subject, category, _), r in per_fragment.items():
-            per_case.setdefault((subject, category), []).append(r["dice"])
+        outcomes = [ok for case, ok in segmented.items() if case[2] == segmentation]
         lines.append(f"| {segmentation} | {len(per_fragment)} | {_mean_sd(r['dice'] for r in per_fragment.values())} | "
                      f"{_mean_sd(r['hausdorff_mm'] for r in per_fragment.values())} | "
-                     f"{100 * np.mean([success(v) for v in per_case.values()]):.0f}% of {len(per_case)} cases |")
+                     f"{100 * np.mean(outcomes):.0f}% of {len(outcomes)} cases |")
     lines += ["", "## Seconds per case (mean +- SD)", "", "| stage | seconds |", "|---|---|"]
     for stage in ("seconds_segmentation", "seconds_planning", "seconds_registration"):
         lines.append(f"| {stage.split('_')[1]} | {_mean_sd(r[stage] for r in good)} |")

@@ -152,7 +152,7 @@ def run_case(ct: sitk.Image, truth: sitk.Image, seeds: dict, method: str, save=N
     wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
     if save is not None and error is None:
         Path(save).parent.mkdir(parents=True, exist_ok=True)
-        sitk.WriteImage(labels, str(save))
+        io.write_image(save, labels, overwrite=True)
     scores = metrics.evaluate(truth, labels)
     return {"method": method, "wall_s": wall, "cpu_s": cpu, "stages": stages, "error": error,
             "fragments": scores["fragments"], "success": scores["success"] and error is None}
