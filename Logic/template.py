@@ -471,6 +471,8 @@ def bspline_matrix(grid: BSplineGrid, points) -> sparse.csr_matrix:
     ``W @ C`` for coefficients C (nodes, 3). Points whose 4x4x4 support leaves the grid get zero rows
     (ITK returns no displacement there)."""
     points = np.asarray(points, dtype=float)
+    if not np.all(np.isfinite(points)):  # NaN would turn into wrapped-around integer node indices
+        raise ValueError("bspline_matrix: points are not all finite (a degenerate pose upstream?)")
     direction = np.asarray(grid.direction, dtype=float).reshape(3, 3)
     g = (points - np.asarray(grid.origin)) @ direction / np.asarray(grid.spacing)
     base = np.floor(g).astype(int) - 1

@@ -170,6 +170,8 @@ def test_bspline_matches_simpleitk(template):
     nodes = voxel_centers(tm.psi_reference_image(template, RIGHT_INNOMINATE))[::37]
     np.testing.assert_allclose(field.reshape(-1, 3)[::37],
                                tm.bspline_matrix(g, nodes) @ tm.coefficient_columns(coefficients, g.nodes), atol=1e-9)
+    with pytest.raises(ValueError, match="not all finite"):
+        tm.bspline_matrix(g, np.vstack([x[:3], [np.nan, 0.0, 0.0]]))
 
 
 def test_psi_points_agree_with_the_image_and_have_exact_jacobians(template):
