@@ -119,9 +119,14 @@ def _client(scheduler, workers: int | None):
     from dask.distributed import Client, LocalCluster
     if scheduler:
         return Client(scheduler), None
-    # One single-threaded worker per core; 4 GB each is the budget per worker.
-    cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1, memory_limit="4GiB",
-                           processes=True, dashboard_address=None, silence_logs=logging.WARNING)
+    # One single-threaded worker per core; 4 GB each is the budget per worker. ITK's filters and
+    # the numba kernels would otherwise start a thread per core in every worker (Dask already limits
+    # OpenMP and BLAS the same way).
+    n_workers = workers or os.cpu_count() or 1
+    threads = str(max(1, (os.cpu_count() or 1) // n_workers))
+    cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, memory_limit="4GiB", processes=True,
+                           dashboard_address=None, silence_logs=logging.WARNING,
+                           env={"ITK_GLOBAL_DEFAULT_NUMBER_OF_THREADS": threads, "NUMBA_NUM_THREADS": threads})
     return Client(cluster), cluster
 
 
