@@ -129,16 +129,20 @@ class Body:
 
 
 def sample_body(labels: sitk.Image, values, spacing_mm: float, ct: sitk.Image | None = None,
-                label: int | None = None) -> Body:
+                label: int | None = None, within: tuple | None = None) -> Body:
     """Samples of the union of label ``values``: voxel blocks of about ``spacing_mm`` each become one
     point at the block's density-weighted mean position, weighted by its attenuation x volume (the
     CT's attenuation above soft tissue inside the body, or a constant bone value without a CT). The
-    mean position (not the block centre) keeps a partly filled block's point where its voxels are."""
-    inside = np.isin(sitk.GetArrayViewFromImage(labels), list(values))
+    mean position (not the block centre) keeps a partly filled block's point where its voxels are.
+    ``within``: (k, j, i) slices known to hold every voxel of ``values`` (only they are searched)."""
+    within = within or (slice(None),) * 3
+    inside = np.isin(sitk.GetArrayViewFromImage(labels)[within], list(values))
     if not inside.any():
         raise InputError(f"label(s) {sorted(values)}: no voxels in the label map")
     box = bounding_box(inside)
     inside = inside[box]
+    box = tuple(slice(w.indices(n)[0] + b.start, w.indices(n)[0] + b.stop)
+                for w, b, n in zip(within, box, labels.GetSize()[::-1]))
     if ct is not None:
         contrast = hu_to_attenuation(sitk.GetArrayViewFromImage(ct)[box]) - hu_to_attenuation(0.0)
         density = np.where(inside, np.maximum(contrast, 0.1 * BONE_ATTENUATION), 0.0)
@@ -167,11 +171,17 @@ class Sampler:
 
     def __init__(self, labels: sitk.Image, ct: sitk.Image | None = None):
         self.labels, self.ct, self.cache = labels, ct, {}
+        # each label's bounding box, found in one pass, so a body is looked for only where it is
+        self.boxes = dict(enumerate(ndimage.find_objects(sitk.GetArrayViewFromImage(labels)), start=1))
 
     def __call__(self, values, spacing_mm: float, label: int | None = None, weighted: bool = True) -> Body:
         key = (tuple(sorted(values)), float(spacing_mm), label, weighted)
         if key not in self.cache:
-            self.cache[key] = sample_body(self.labels, values, spacing_mm, self.ct if weighted else None, label)
+            boxes = [self.boxes[v] for v in values if self.boxes.get(v) is not None]
+            within = tuple(slice(min(b[a].start for b in boxes), max(b[a].stop for b in boxes))
+                           for a in range(3)) if boxes else None
+            self.cache[key] = sample_body(self.labels, values, spacing_mm, self.ct if weighted else None, label,
+                                          within)
         return self.cache[key]
 
 
@@ -197,12 +207,13 @@ def splat_drrs(bodies: list[Body], poses: np.ndarray, projection: np.ndarray, sh
     return images
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True, fastmath=True, parallel=True)
 def _splat(points, weights, owner, combined, images):
     """The splatting loop of :func:`splat_drrs`: each sample's four bilinear corners receive w / w_h^2
-    (``weights`` already divided by the pixel area)."""
+    (``weights`` already divided by the pixel area). Candidates are shared out among the cores; each
+    writes only its own image."""
     rows, cols = images.shape[1], images.shape[2]
-    for k in range(images.shape[0]):
+    for k in numba.prange(images.shape[0]):
         for n in range(points.shape[0]):
             m = combined[k, owner[n]]
             x, y, z = points[n, 0], points[n, 1], points[n, 2]
@@ -368,19 +379,20 @@ def _gaussian_taps(sigma: float, truncate: float = 3.0) -> tuple[np.ndarray, np.
     return phi.astype(np.float32), (x / sigma ** 2 * phi).astype(np.float32)
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True, fastmath=True, parallel=True)
 def _go_kernel(drrs, smooth, derivative, rows, cols, fixed_gx, fixed_gy, threshold2, scores):
     """For each DRR: pad it by reflection (scipy.ndimage's "reflect" border), smooth across rows (for gx)
     and across columns (for gy), take the derivative taps at the mask pixels only, and add cos(2 angle)
     to the fixed unit gradient where |g|^2 exceeds ``threshold2``. Separable: gx = d/dcol (G_row * I),
-    gy = d/drow (G_col * I); the inner loops run along contiguous rows."""
+    gy = d/drow (G_col * I); the inner loops run along contiguous rows. DRRs are shared out among the
+    cores, each with its own scratch images."""
     count, height, width = drrs.shape
     taps = smooth.shape[0]
     radius = taps // 2
-    padded = np.empty((height + 2 * radius, width + 2 * radius), np.float32)
-    along_rows = np.empty((height, width + 2 * radius), np.float32)   # padded columns, for gx
-    along_cols = np.empty((height + 2 * radius, width), np.float32)   # padded rows, for gy
-    for k in range(count):
+    for k in numba.prange(count):
+        padded = np.empty((height + 2 * radius, width + 2 * radius), np.float32)
+        along_rows = np.empty((height, width + 2 * radius), np.float32)   # padded columns, for gx
+        along_cols = np.empty((height + 2 * radius, width), np.float32)   # padded rows, for gy
         for r in range(height + 2 * radius):
             source_r = min(max(r - radius, -(r - radius) - 1), 2 * height - (r - radius) - 1)
             for c in range(width + 2 * radius):
@@ -545,13 +557,15 @@ def solve_geometries(sample: Sampler, views, reference: list[int], moving: list[
 
 
 def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], reference_labels,
-             ct: sitk.Image | None = None, settings: RegistrationSettings = RegistrationSettings()) -> RegistrationResult:
+             ct: sitk.Image | None = None, settings: RegistrationSettings = RegistrationSettings(),
+             sample: Sampler | None = None) -> RegistrationResult:
     """Register every fragment of ``labels`` to one or two fluoroscopy views (Eqs. 9a-b).
 
     ``views``: (image array (rows, cols), nominal geometry) pairs. ``reference_labels``: the fragments
     that did not move since the CT (the undislocated bone(s)); they fix the geometry and keep the
     identity. Every other fragment's pose (preoperative -> intraoperative) is solved over all views,
-    started at its preoperative pose (module doc). ``ct``: CT-weighted DRRs (else binary)."""
+    started at its preoperative pose (module doc). ``ct``: CT-weighted DRRs (else binary). ``sample``:
+    a :class:`Sampler` of ``labels`` and ``ct`` to share the bodies' samples with the caller."""
     _check_views(views)
     present = sorted(int(v) for v in np.unique(sitk.GetArrayFromImage(labels)) if v)
     reference = [v for v in present if v in set(reference_labels)]
@@ -560,7 +574,7 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
     moving = [v for v in present if v not in reference]
     timer = StageTimer()
     result = RegistrationResult([], {v: np.eye(4) for v in present}, {v: True for v in present})
-    sample = Sampler(labels, ct)
+    sample = sample or Sampler(labels, ct)
     geometries = solve_geometries(sample, views, reference, moving, settings, timer, result.scores)
     result.geometries = geometries
     final = [after for key, (_, after) in result.scores.items()
@@ -848,7 +862,8 @@ def register_files(labels_path, views, out_dir, plan_dir=None, ct_path=None, ove
     elif not set(reference) & set(present):
         raise InputError(f"reference fragments {sorted(reference)}: none is in {labels_path}")
     reference = sorted(set(reference) & set(present))
-    result = register(labels, [(image, geometry) for _, image, geometry in loaded], reference, ct, settings)
+    sample = Sampler(labels, ct)
+    result = register(labels, [(image, geometry) for _, image, geometry in loaded], reference, ct, settings, sample)
     for warning in result.warnings:
         log.warning("%s: %s", labels_path, warning)
     record = {"format": REGISTRATION_FORMAT, "labels": str(labels_path), "reference": reference,
@@ -873,7 +888,7 @@ def register_files(labels_path, views, out_dir, plan_dir=None, ct_path=None, ove
         # where the plan puts each fragment in the intraoperative scene: G(n) @ T_3D2D(n)
         planned = {g["label"]: compose(np.array(g["matrix"]), result.poses[g["label"]]) for g in record["guidance"]}
     level = settings.levels[-1]
-    bodies = {label: sample_body(labels, [label], level.sample_mm, ct, label) for label in present}
+    bodies = {label: sample([label], level.sample_mm, label) for label in present}
     with io.atomic_directory(out_dir, overwrite) as folder:
         for (name, image, _), geometry in zip(loaded, result.geometries):
             _write_png(folder / f"overlay_{name}.png",

@@ -112,6 +112,17 @@ def test_samples_sit_at_the_voxels_mean_position(phantom):
     assert coarse.weights.sum() == pytest.approx(fine.weights.sum(), rel=1e-5)
 
 
+def test_sampler_searches_label_boxes_only_and_samples_the_same(phantom):
+    ct, labels = phantom
+    sampler = reg.Sampler(labels, ct)
+    for values, label in (([1], 1), ([2], 2), ([1, 2], None)):
+        whole, boxed = reg.sample_body(labels, values, 3.0, ct, label), sampler(values, 3.0, label)
+        np.testing.assert_array_equal(boxed.points, whole.points)
+        np.testing.assert_array_equal(boxed.weights, whole.weights)
+    with pytest.raises(InputError, match="no voxels"):
+        sampler([7], 3.0)
+
+
 def test_population_drrs_equal_one_by_one(phantom):
     ct, labels = phantom
     geometry = nominal_view("inlet", (0.0, 0.0, 0.0), shape=(48, 48), pixel_size_mm=4.8)

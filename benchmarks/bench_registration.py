@@ -17,6 +17,7 @@ starting new cases after that long (the table says how many ran).
 from __future__ import annotations
 
 import argparse
+import ast
 import json
 import os
 import resource
@@ -87,6 +88,29 @@ def run_case(folder: Path, settings: RegistrationSettings, names=("ap", "inlet")
 
 
 NOTES = """
+## Session 5: both cores, and what did not pay
+
+The cases are rebuilt from the leave-one-out study's case folders (same simulator, subject, category
+and seed), so they differ from session 3's: seed placement changed in between, and with it the random
+stream that draws the views. Same case, idle machine, register_files wall / CPU s:
+
+| version (case_001_unilateral-3 unless noted) | wall s | CPU s |
+|---|---|---|
+| session 4 code (one thread; case 001_unilateral-2 of the study, under load 3) | 26.1 | 17.4 |
+| the same, alone (NUMBA_NUM_THREADS=1, case 001_unilateral-2) | 17.2 | 18.8 |
+| splatting and GO kernels parallel over the candidates (numba prange; case 001_unilateral-2) | 12.4 | 21.5 |
+| + each label's box found once (ndimage.find_objects), overlays reuse the registration's samples | 10.5 | 18.6 |
+
+40-case runs, idle machine:
+
+| version | mean mm / deg | median mm / deg | geometry mm | wall s |
+|---|---|---|---|---|
+| parallel kernels | 0.86 / 0.96 | 0.68 / 0.51 | 0.51 | 10.02 +- 0.87 |
+| + reference bones sampled at 1.5 mm in the geometry step (rejected) | 0.95 / 0.98 | 0.67 / 0.58 | 0.61 | 10.25 +- 1.17 |
+
+The 1.5 mm reference samples made the 2x geometry step 1.8 s faster on one case (2.7 -> 0.9 s), but did not change
+the 40-case mean time, and the geometry got worse. Rejected; the setting was removed.
+
 ## Session 3: what changed and why (the table above is this code)
 
 | version (16 cases of the first run, 39 dislocated fragments) | mean mm / deg | median mm / deg | success | CPU s |
@@ -182,8 +206,8 @@ def _mean_sd(values) -> str:
 def table(results: list[dict], names, settings: RegistrationSettings, started: str) -> str:
     """The markdown report of ``results``."""
     lines = ["# 3D-2D registration benchmark", "",
-             f"Run {started} on `nproc` = {os.cpu_count()} cores shared with other jobs (nice 5); load average "
-             f"during the run {min(r['load'] for r in results):.1f}-{max(r['load'] for r in results):.1f}. "
+             f"Run {started} on `nproc` = {os.cpu_count()} cores; load average (the run's own threads "
+             f"included) during the run {min(r['load'] for r in results):.1f}-{max(r['load'] for r in results):.1f}. "
              f"{len(results)} simulated cases ({', '.join(sorted({r['category'] for r in results}))}), views "
              f"{' + '.join(names)}, started from the preoperative poses and the nominal geometry (C-arm placed "
              "with 10 mm / 2 deg SD error), ground-truth labels, CT-weighted DRRs.", "",
@@ -222,8 +246,8 @@ def table(results: list[dict], names, settings: RegistrationSettings, started: s
     lines += ["", f"Geometry step: mean reprojection distance of the fragment centroids, solved vs true geometry, at "
               f"the detector: {_mean_sd(geometry)} mm.", "",
               f"Time per registration (register_files, incl. reading and overlays): wall {_mean_sd([r['seconds'] for r in results])} s, "
-              f"CPU {_mean_sd([r['cpu_seconds'] for r in results])} s (wall is inflated by the shared machine's load; "
-              "CPU seconds are the process's own).", "",
+              f"CPU {_mean_sd([r['cpu_seconds'] for r in results])} s (CPU seconds are the process's own, summed over "
+              "its threads: the DRR and GO kernels share the candidates out among the cores).", "",
               "| case | fragments (label: mm / deg) | geometry mm | wall s | CPU s | load |", "|---|---|---|---|---|---|"]
     for r in results:
         frags = ", ".join(f"{f['label']}: {f['translation_mm']:.2f} / {f['rotation_deg']:.2f}" for f in r["fragments"])
@@ -241,18 +265,23 @@ def main() -> None:
     parser.add_argument("--views", nargs="+", default=["ap", "inlet"])
     parser.add_argument("--resume", action="store_true",
                         help="keep the cases already in results/registration.json and run only the others")
+    parser.add_argument("--option", action="append", default=[], metavar="NAME=VALUE",
+                        help="a RegistrationSettings field (Python literal), e.g. geometry_sample_mm=1.5")
+    parser.add_argument("--name", default="registration", help="results/NAME.md and NAME.json")
     parser.add_argument("--report-only", metavar="STARTED",
                         help="rewrite registration.md from results/registration.json (STARTED: the run's start time)")
     args = parser.parse_args()
-    settings = RegistrationSettings()
+    settings = RegistrationSettings(**{k: ast.literal_eval(v) for k, v in (o.split("=", 1) for o in args.option)})
+    out = ROOT / "results"
+    json_path, md_path = out / f"{args.name}.json", out / f"{args.name}.md"
     if args.report_only:
-        results = json.loads((ROOT / "results" / "registration.json").read_text())
-        (ROOT / "results" / "registration.md").write_text(table(results, args.views, settings, args.report_only))
+        results = json.loads(json_path.read_text())
+        md_path.write_text(table(results, args.views, settings, args.report_only))
         return
     started, deadline = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), time.time() + 60 * args.minutes
     results, done = [], set()
     if args.resume:
-        results = json.loads((ROOT / "results" / "registration.json").read_text())
+        results = json.loads(json_path.read_text())
         done = {int(r["case"].split("_")[1]) for r in results}
     while len(done) < args.cases and time.time() < deadline:
         # with --cached-only, take cases as another process simulates them, until the time is up
@@ -267,9 +296,8 @@ def main() -> None:
         print(json.dumps({k: v for k, v in results[-1].items() if k != "fragments"}),
               [(f["label"], round(f["translation_mm"], 2), round(f["rotation_deg"], 2)) for f in results[-1]["fragments"]],
               flush=True)
-        out = ROOT / "results"
-        (out / "registration.json").write_text(json.dumps(results, indent=1) + "\n")
-        (out / "registration.md").write_text(table(results, args.views, settings, started))
+        json_path.write_text(json.dumps(results, indent=1) + "\n")
+        md_path.write_text(table(results, args.views, settings, started))
 
 if __name__ == "__main__":
     main()
