@@ -101,7 +101,7 @@ class RegistrationSettings:
     preoperative pose is confined to ``max_translation_mm`` / ``max_rotation_deg`` (a penalty outside;
     the range of intraoperative motion), so a fragment cannot drift onto a look-alike pose far away. ``chunk``: candidates whose DRRs are held in memory at
     once."""
-    levels: tuple = (Level(8, 3.0, 40, 4.0, 4.0, 30), Level(4, 2.0, 20, 1.0, 1.0, 30), Level(2, 1.0, 12, 0.5, 0.5, 15))
+    levels: tuple = (Level(8, 3.0, 40, 4.0, 4.0, 20), Level(4, 2.0, 20, 1.0, 1.0, 20), Level(2, 1.0, 12, 0.5, 0.5, 30))
     geometry_sigma_mm: float = 8.0
     geometry_sigma_deg: float = 2.0
     margin_mm: float = 15.0

@@ -108,6 +108,16 @@ stream that draws the views. Same case, idle machine, register_files wall / CPU 
 | parallel kernels | 0.86 / 0.96 | 0.68 / 0.51 | 0.51 | 10.02 +- 0.87 |
 | + reference bones sampled at 1.5 mm in the geometry step (rejected) | 0.95 / 0.98 | 0.67 / 0.58 | 0.61 | 10.25 +- 1.17 |
 
+| parallel kernels, generations 20 / 20 / 30 at 8x / 4x / 2x (were 30 / 30 / 15): the defaults | 0.85 / 0.78 | 0.50 / 0.43 | 0.41 | 11.46 +- 1.36 |
+
+Why more generations at 2x: with the true geometry, GO at the true pose beats the found pose for most of
+the worst fragments (case_034 fragment 22: 0.2688 vs 0.2640, case_008 fragment 22: 0.2662 vs 0.2540);
+with the solved geometry it is the other way round (0.2212 vs 0.2711, 0.2465 vs 0.2608). The fragments
+absorb the geometry's error. On the first 10 cases, 30 generations at 2x (instead of 15) took the geometry
+from 0.50 to 0.44 mm and the median fragment error from 0.68 / 0.50 to 0.45 / 0.38. Cutting the coarse
+levels to 20 generations then gave 0.39 mm and 0.42 / 0.41 in the same time (10.6 s). Smaller coarse
+populations as well (8x: 30, 4x: 16) made it worse (0.49 mm, 0.54 / 0.42) and no faster (10.9 s).
+
 The 1.5 mm reference samples made the 2x geometry step 1.8 s faster on one case (2.7 -> 0.9 s), but did not change
 the 40-case mean time, and the geometry got worse. Rejected; the setting was removed.
 
