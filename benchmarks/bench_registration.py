@@ -118,6 +118,10 @@ from 0.50 to 0.44 mm and the median fragment error from 0.68 / 0.50 to 0.45 / 0.
 levels to 20 generations then gave 0.39 mm and 0.42 / 0.41 in the same time (10.6 s). Smaller coarse
 populations as well (8x: 30, 4x: 16) made it worse (0.49 mm, 0.54 / 0.42) and no faster (10.9 s).
 
+A full-resolution (1x) polish of every fragment after the 2x level (1 mm samples, population 12,
+15 generations, 0.25 mm / 0.25 deg) was tried on the first 10 cases: fragments of under 50 ml went from
+1.08 to 1.07 deg (median 0.72 -> 0.65), all from 0.56 to 0.57 deg, for 6 s more per registration. Not kept.
+
 The 1.5 mm reference samples made the 2x geometry step 1.8 s faster on one case (2.7 -> 0.9 s), but did not change
 the 40-case mean time, and the geometry got worse. Rejected; the setting was removed.
 
