@@ -75,6 +75,7 @@ from .geometry import physical_to_continuous_index
 from .timing import StageTimer
 
 log = logging.getLogger(__name__)
+SPECK_ML = 1.0  # a label smaller than this is reported: its seeds did not claim their fragment
 
 METHODS = ("cmf", "region-grow")
 AIR_HU = -500.0
@@ -1044,11 +1045,18 @@ def segment(ct: sitk.Image, seeds: dict, method: str = "cmf", **options) -> Segm
         if empty:
             raise InputError(f"label {empty[0]} came out empty (its seeds lie in no bone-like region); "
                              f"nothing written")
+        voxel_ml = float(np.prod(spacing)) / 1000.0
+        # a label that kept little more than its seeds lost its bone to a neighbour: the user should know
+        warnings = [f"label {label}: only {n * voxel_ml:.2f} mL, little more than its seeds (its bone went to "
+                    f"another label or is not bone-like); add seeds deeper inside the fragment"
+                    for label, n in counts.items() if n * voxel_ml < SPECK_ML]
+        for warning in warnings:
+            log.warning(warning)
         full = np.zeros(array.shape, np.uint8)
         full[roi] = labels
         image = sitk.GetImageFromArray(full)
         image.CopyInformation(ct)
-    info.update(method=method, roi=[[s.start, s.stop] for s in roi[::-1]], voxels=counts)
+    info.update(method=method, roi=[[s.start, s.stop] for s in roi[::-1]], voxels=counts, warnings=warnings)
     return SegmentationResult(image, dict(timer.seconds), info)
 
 

@@ -170,6 +170,20 @@ def test_label_that_comes_out_empty_is_named_and_nothing_is_written(phantom, tmp
     assert not out.exists() and not list(tmp_path.glob(".out*"))
 
 
+def test_label_that_keeps_little_more_than_its_seeds_is_reported(phantom, caplog):
+    ct, _, seeds = phantom
+    array = sitk.GetArrayFromImage(ct)
+    array[30:32, 44:46, 66:68] = 1300  # a bright speck in the muscle, far from both bones
+    speck = sitk.GetImageFromArray(array)
+    speck.CopyInformation(ct)
+    clicked = {**seeds, 13: np.array(speck.TransformIndexToPhysicalPoint((66, 44, 30)), float)[None]}
+    result = seg.segment(speck, clicked, "cmf")
+    assert 0 < result.info["voxels"][13] * np.prod(ct.GetSpacing()) / 1e3 < seg.SPECK_ML
+    assert len(result.info["warnings"]) == 1 and result.info["warnings"][0].startswith("label 13: only")
+    assert "label 13: only" in caplog.text
+    assert seg.segment(ct, seeds, "cmf").info["warnings"] == []
+
+
 def test_unknown_method_and_option(phantom):
     ct, _, seeds = phantom
     with pytest.raises(InputError, match="method 'watershed'"):
