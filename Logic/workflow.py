@@ -16,7 +16,8 @@ same, or {method, skipped: why} for a method that does not apply (mirror with bo
 ``registration`` {seconds, views [names], fragments [{label, error_translation_mm, error_rotation_deg,
 error_in_plane_mm, error_out_of_plane_mm (in the first view), views {name: {in_plane_mm, out_of_plane_mm,
 in_plane_deg, out_of_plane_deg}}, reliable}]}; ``guidance`` {seconds, fragments [{label, translation_mm [3],
-rotation_deg [3]}]}; ``seconds`` per stage.
+rotation_deg [3]}]}; ``seconds`` per stage. ``segmentation``, each plan and ``registration`` also hold
+``warnings`` [str], what that stage reported (a fragment too small to plan, an unreliable registration).
 
 Errors follow README "Errors": the residual of estimate against truth at the fragment's centroid.
 Planning: residual ``inverse(P_o) @ P_n @ D_n`` (plan after dislocation, relative to the reference bone o's
@@ -131,16 +132,19 @@ def run_case(case_dir, out, template, segmentation: str = "cmf", methods=("adapt
     timer = StageTimer(echo)
     labels = folder / "labels.nii.gz"
     truth = io.read_image(case["folder"] / "labels.nii.gz")
+    segmentation_warnings = []
     with timer.stage("segmentation"):
         if segmentation == "truth":
             io.write_image(labels, truth, overwrite=True)
         else:
-            segment_files(case["folder"] / "ct.nii.gz", case["folder"] / "seeds.mrk.json", labels, segmentation,
-                          overwrite=True)
+            summary = segment_files(case["folder"] / "ct.nii.gz", case["folder"] / "seeds.mrk.json", labels,
+                                    segmentation, overwrite=True)
+            segmentation_warnings = summary["info"].get("warnings", [])
     report = {"format": "fracture-reduction report", "case": {k: case[k] for k in ("subject", "category", "seed")},
               "template": str(template),
               "segmentation": {"method": segmentation, "seconds": round(timer.seconds["segmentation"], 2),
-                               **segmentation_scores(truth, io.read_image(labels))}}
+                               **segmentation_scores(truth, io.read_image(labels)),
+                               "warnings": segmentation_warnings}}
     # The simulated study gives the planner the dislocated bones, as the source study did.
     dislocated = sorted({f["bone"] for f in case["fragments"] if f["dislocated"]}) or None
     plans = {}
@@ -153,7 +157,8 @@ def run_case(case_dir, out, template, segmentation: str = "cmf", methods=("adapt
                                   dislocated=dislocated)
         record = io.read_json(Path(plan_dir) / "plan.json")
         plans[method] = {"method": method, "seconds": round(timer.seconds[f"planning ({method})"], 2),
-                         "fragments": plan_errors(_matrices(record["fragments"]), case)}
+                         "fragments": plan_errors(_matrices(record["fragments"]), case),
+                         "warnings": record.get("warnings", [])}
     planned = [m for m in methods if "skipped" not in plans[m]]
     if not planned:
         raise InputError(f"no planning method of {', '.join(methods)} applies to this case")
@@ -168,7 +173,8 @@ def run_case(case_dir, out, template, segmentation: str = "cmf", methods=("adapt
         reliable = {int(f["label"]): f.get("reliable", True) for f in record["fragments"]}
         report["registration"] = {"seconds": round(float(record["seconds"]), 2),
                                   "views": [v["name"] for v in case["views"]],
-                                  "fragments": registration_errors(_matrices(record["fragments"]), reliable, case)}
+                                  "fragments": registration_errors(_matrices(record["fragments"]), reliable, case),
+                                  "warnings": record.get("warnings", [])}
         report["guidance"] = {"seconds": round(float(record.get("guidance_seconds", 0.0)), 3),
                               "fragments": [{"label": int(g["label"]),
                                              "translation_mm": [round(float(x), 2) for x in g["translation_mm"]],

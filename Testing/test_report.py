@@ -88,6 +88,18 @@ def test_report_has_the_plan_in_anatomical_terms_and_every_section(demo_report, 
     assert base64.b64decode(page.images[0].split(",", 1)[1]) == images["plan ap"].read_bytes()
 
 
+def test_report_lists_each_stages_warnings_escaped(tmp_path):
+    from fracture_reduction.widgets.report import report_html
+    report = {"segmentation": {"method": "cmf", "seconds": 1.0, "fragments": [{"label": 1, "dice": 0.9}],
+                               "warnings": ["label 1: only 0.00 mL, little more than its seeds"]},
+              "registration": {"seconds": 2.0, "fragments": [], "warnings": ["fragment 22: GO <0.1>"]},
+              "planning": {"method": "adaptive", "seconds": 1.0, "fragments": []}}
+    page = report_html(report, {})
+    assert page.count('<ul class="warnings">') == 2
+    assert "<li>label 1: only 0.00 mL, little more than its seeds</li>" in page
+    assert "GO &lt;0.1&gt;" in page and "<0.1>" not in page
+
+
 def test_report_rejects_a_missing_image_and_an_existing_output(demo_report, tmp_path):
     from fracture_reduction.widgets.report import write_report
     folder, images = demo_report

@@ -6,6 +6,8 @@ seconds, fragments [{label, bone, translation_mm [3], rotation_deg [3], error_tr
 error_rotation_deg}]}, ``registration`` {seconds, fragments [{label, error_translation_mm,
 error_rotation_deg, error_in_plane_mm, error_out_of_plane_mm, reliable}]} and ``guidance`` {seconds,
 fragments [{label, translation_mm [3], rotation_deg [3]}]}; absent sections and columns are left out.
+A section's ``warnings`` [str] (what the stage reported: a fragment it could not plan, a registration
+it does not trust) are listed under its table.
 Motions in anatomical terms: translation of the fragment centroid along left-right (+ toward the
 patient's left), anterior-posterior (+ posterior), superior-inferior (+ superior), rotation (deg) about
 those axes (right-hand rule).
@@ -39,6 +41,7 @@ table { border-collapse: collapse; margin: 8px 0 16px; }
 th, td { border: 1px solid #bbb; padding: 4px 10px; text-align: right; }
 th { background: #eee; } td:first-child, th:first-child, td.text { text-align: left; }
 .figures { display: flex; flex-wrap: wrap; gap: 12px; }
+.warnings { color: #a04000; }
 figure { margin: 0; } figure img { width: 420px; border: 1px solid #ccc; }
 figcaption { font-size: 13px; text-align: center; }
 .note { font-size: 13px; color: #555; }
@@ -137,6 +140,9 @@ def report_html(report: dict, images: dict[str, Path]) -> str:
             continue
         method = f" ({html.escape(str(section['method']))})" if section.get("method") else ""
         parts += [f"<h2>{title}{method}</h2>", table(section.get("fragments", []), columns)]
+        if section.get("warnings"):
+            items = "".join(f"<li>{html.escape(str(w))}</li>" for w in section["warnings"])
+            parts.append(f'<ul class="warnings">{items}</ul>')
         timings.append({"stage": key, "seconds": _seconds(section)})
     parts += ["<h2>Timings</h2>", table(timings, [("stage", "stage"), ("seconds", "seconds")])]
     if images:
