@@ -995,7 +995,8 @@ def _graph_cut(ct: np.ndarray, bone: np.ndarray, seeds_kji: dict, low_hu: float,
 @dataclass
 class SegmentationResult:
     """``labels``: uint8 label map on the CT's grid (seed labels, 0 background); ``seconds``: wall-clock
-    time per stage; ``info``: region of interest, band size, solver iterations, voxels per label."""
+    time per stage; ``info``: region of interest, band size, solver iterations, voxels and mL per label,
+    ``warnings`` (labels under ``SPECK_ML``)."""
     labels: sitk.Image
     seconds: dict
     info: dict
@@ -1045,18 +1046,19 @@ def segment(ct: sitk.Image, seeds: dict, method: str = "cmf", **options) -> Segm
         if empty:
             raise InputError(f"label {empty[0]} came out empty (its seeds lie in no bone-like region); "
                              f"nothing written")
-        voxel_ml = float(np.prod(spacing)) / 1000.0
+        volume_ml = {label: n * float(np.prod(spacing)) / 1000.0 for label, n in counts.items()}
         # a label that kept little more than its seeds lost its bone to a neighbour: the user should know
-        warnings = [f"label {label}: only {n * voxel_ml:.2f} mL, little more than its seeds (its bone went to "
+        warnings = [f"label {label}: only {ml:.2f} mL, little more than its seeds (its bone went to "
                     f"another label or is not bone-like); add seeds deeper inside the fragment"
-                    for label, n in counts.items() if n * voxel_ml < SPECK_ML]
+                    for label, ml in volume_ml.items() if ml < SPECK_ML]
         for warning in warnings:
             log.warning(warning)
         full = np.zeros(array.shape, np.uint8)
         full[roi] = labels
         image = sitk.GetImageFromArray(full)
         image.CopyInformation(ct)
-    info.update(method=method, roi=[[s.start, s.stop] for s in roi[::-1]], voxels=counts, warnings=warnings)
+    info.update(method=method, roi=[[s.start, s.stop] for s in roi[::-1]], voxels=counts, volume_ml=volume_ml,
+                warnings=warnings)
     return SegmentationResult(image, dict(timer.seconds), info)
 
 
@@ -1072,8 +1074,7 @@ def segment_files(ct_path, seeds_path, out_path, method: str = "cmf", overwrite:
     seeds = io.read_seeds(seeds_path)
     result = segment(ct, seeds, method, **options)
     io.write_image(out_path, result.labels, overwrite=overwrite)
-    voxel_ml = float(np.prod(ct.GetSpacing())) / 1000.0
     return {"out": str(out_path), "method": method, "labels": sorted(result.info["voxels"]),
             "voxels": result.info["voxels"],
-            "volume_ml": {k: round(v * voxel_ml, 3) for k, v in result.info["voxels"].items()},
+            "volume_ml": {k: round(v, 3) for k, v in result.info["volume_ml"].items()},
             "seconds": {k: round(v, 3) for k, v in result.seconds.items()}, "info": result.info}

@@ -107,7 +107,6 @@ stream that draws the views. Same case, idle machine, register_files wall / CPU 
 |---|---|---|---|---|
 | parallel kernels | 0.86 / 0.96 | 0.68 / 0.51 | 0.51 | 10.02 +- 0.87 |
 | + reference bones sampled at 1.5 mm in the geometry step (rejected) | 0.95 / 0.98 | 0.67 / 0.58 | 0.61 | 10.25 +- 1.17 |
-
 | parallel kernels, generations 20 / 20 / 30 at 8x / 4x / 2x (were 30 / 30 / 15): the defaults | 0.85 / 0.78 | 0.50 / 0.43 | 0.41 | 11.46 +- 1.36 |
 
 Why more generations at 2x: with the true geometry, GO at the true pose beats the found pose for most of
