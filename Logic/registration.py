@@ -39,9 +39,8 @@ small fragment (15-75 ml) scored higher lying along the body outline or along th
 than at its true pose (case_008 of the benchmark: GO 0.27 there against 0.15 at the truth), and the
 search left a nearly correct start for poses 10-20 mm away.
 
-Run time: splatting is a compiled loop (numba), single-threaded on purpose: the study runs one process
-per core, and a two-thread kernel beside a busy core ran at half speed. Gaussian gradients of the DRRs
-then take most of the time.
+Run time: splatting and the GO sum are compiled loops (numba) over the population's candidates, shared
+out among the cores (``NUMBA_NUM_THREADS``; the study's workers set it to their share of the cores).
 
 Matrices compose right to left (README): the guidance for fragment n with reference bone o is
 ``G(n) = T_3D2D(o) @ T(n) @ inverse(T_3D2D(n))``, the motion still to apply to the fragment at its
@@ -54,6 +53,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from pathlib import Path
 
 import numba
@@ -185,56 +185,96 @@ class Sampler:
         return self.cache[key]
 
 
-def splat_drrs(bodies: list[Body], poses: np.ndarray, projection: np.ndarray, shape,
+@dataclass(frozen=True)
+class PackedSamples:
+    """The samples of a list of bodies as the splatting kernel reads them: coordinates as separate
+    contiguous arrays (x, y, z), weights, and body b's samples at ``starts[b]:starts[b + 1]``."""
+    x: np.ndarray
+    y: np.ndarray
+    z: np.ndarray
+    weights: np.ndarray
+    starts: np.ndarray
+
+
+def pack_samples(bodies: list[Body]) -> PackedSamples:
+    points = np.concatenate([b.points for b in bodies]).astype(np.float32)
+    starts = np.concatenate([[0], np.cumsum([len(b.points) for b in bodies])]).astype(np.int64)
+    return PackedSamples(*(np.ascontiguousarray(points[:, a]) for a in range(3)),
+                         np.concatenate([b.weights for b in bodies]).astype(np.float32), starts)
+
+
+def splat_drrs(bodies: list[Body] | PackedSamples, poses: np.ndarray, projection: np.ndarray, shape,
                pixel_size: float) -> np.ndarray:
-    """DRRs (K, rows, cols) of ``bodies`` at ``poses`` (K, B, 4, 4), projected by ``projection``
-    ((3, 4) or one per candidate (K, 3, 4)) onto ``shape`` pixels of ``pixel_size`` mm, by bilinear
-    splatting of the weighted samples.
+    """DRRs (K, rows, cols) of ``bodies`` (or their :func:`pack_samples`) at ``poses`` (K, B, 4, 4),
+    projected by ``projection`` ((3, 4) or one per candidate (K, 3, 4)) onto ``shape`` pixels of
+    ``pixel_size`` mm, by bilinear splatting of the weighted samples.
 
     A sample of attenuation-volume w at homogeneous depth w_h (1 on the detector) adds
     w / (w_h * pixel_size)^2: its attenuation spread over the pixel's back-projected area, so the
     DRR approximates line integrals. The image is as fine as the samples: smooth it by about half the
     projected sample spacing (:func:`smoothing_px`) before taking gradients."""
+    packed = bodies if isinstance(bodies, PackedSamples) else pack_samples(bodies)
     count = poses.shape[0]
     projection = np.broadcast_to(projection, (count, 3, 4))
     # (K, 3, 4) @ pose (K, B, 4, 4) -> per candidate and body, the projection of the body's points
     combined = np.einsum("kij,kbjl->kbil", projection, poses).astype(np.float32)
-    points = np.concatenate([b.points for b in bodies]).astype(np.float32)
-    weights = np.concatenate([b.weights for b in bodies]).astype(np.float32) / np.float32(pixel_size ** 2)
-    owner = np.repeat(np.arange(len(bodies), dtype=np.int64), [len(b.points) for b in bodies])
     images = np.zeros((count, shape[0], shape[1]), np.float32)
-    _splat(points, weights, owner, combined, images)
+    _splat(packed.x, packed.y, packed.z, packed.weights / np.float32(pixel_size ** 2), packed.starts, combined,
+           images)
     return images
 
 
+_SPLAT_BLOCK = 1024  # samples projected at once before they are spread (keeps both loops in cache)
+
+
 @numba.njit(cache=True, fastmath=True, parallel=True)
-def _splat(points, weights, owner, combined, images):
+def _splat(xs, ys, zs, weights, starts, combined, images):
     """The splatting loop of :func:`splat_drrs`: each sample's four bilinear corners receive w / w_h^2
     (``weights`` already divided by the pixel area). Candidates are shared out among the cores; each
-    writes only its own image."""
+    writes only its own image. Per body and block of samples, a first loop projects (it vectorises),
+    a second spreads; samples within a pixel of the border take the checked path."""
     rows, cols = images.shape[1], images.shape[2]
     for k in numba.prange(images.shape[0]):
-        for n in range(points.shape[0]):
-            m = combined[k, owner[n]]
-            x, y, z = points[n, 0], points[n, 1], points[n, 2]
-            h = m[2, 0] * x + m[2, 1] * y + m[2, 2] * z + m[2, 3]
-            c = (m[0, 0] * x + m[0, 1] * y + m[0, 2] * z + m[0, 3]) / h
-            r = (m[1, 0] * x + m[1, 1] * y + m[1, 2] * z + m[1, 3]) / h
-            if c < -1.0 or c >= cols or r < -1.0 or r >= rows:
-                continue
-            w = weights[n] / (h * h)
-            c0, r0 = int(np.floor(c)), int(np.floor(r))
-            fc, fr = c - c0, r - r0
-            if r0 >= 0:
-                if c0 >= 0:
-                    images[k, r0, c0] += w * (1 - fc) * (1 - fr)
-                if c0 + 1 < cols:
-                    images[k, r0, c0 + 1] += w * fc * (1 - fr)
-            if r0 + 1 < rows:
-                if c0 >= 0:
-                    images[k, r0 + 1, c0] += w * (1 - fc) * fr
-                if c0 + 1 < cols:
-                    images[k, r0 + 1, c0 + 1] += w * fc * fr
+        image = images[k]
+        columns = np.empty(_SPLAT_BLOCK, np.float32)
+        lines = np.empty(_SPLAT_BLOCK, np.float32)
+        amounts = np.empty(_SPLAT_BLOCK, np.float32)
+        for b in range(starts.shape[0] - 1):
+            m = combined[k, b]
+            m00, m01, m02, m03 = m[0, 0], m[0, 1], m[0, 2], m[0, 3]
+            m10, m11, m12, m13 = m[1, 0], m[1, 1], m[1, 2], m[1, 3]
+            m20, m21, m22, m23 = m[2, 0], m[2, 1], m[2, 2], m[2, 3]
+            for first in range(starts[b], starts[b + 1], _SPLAT_BLOCK):
+                count = min(_SPLAT_BLOCK, starts[b + 1] - first)
+                for i in range(count):
+                    x, y, z = xs[first + i], ys[first + i], zs[first + i]
+                    inverse_h = np.float32(1.0) / (m20 * x + m21 * y + m22 * z + m23)
+                    columns[i] = (m00 * x + m01 * y + m02 * z + m03) * inverse_h
+                    lines[i] = (m10 * x + m11 * y + m12 * z + m13) * inverse_h
+                    amounts[i] = weights[first + i] * inverse_h * inverse_h
+                for i in range(count):
+                    c, r, w = columns[i], lines[i], amounts[i]
+                    if 0.0 <= c < cols - 1 and 0.0 <= r < rows - 1:
+                        c0, r0 = int(c), int(r)
+                        fc, fr = c - c0, r - r0
+                        upper, lower = w * (1 - fr), w * fr
+                        image[r0, c0] += upper * (1 - fc)
+                        image[r0, c0 + 1] += upper * fc
+                        image[r0 + 1, c0] += lower * (1 - fc)
+                        image[r0 + 1, c0 + 1] += lower * fc
+                    elif -1.0 <= c < cols and -1.0 <= r < rows:
+                        c0, r0 = int(np.floor(c)), int(np.floor(r))
+                        fc, fr = c - c0, r - r0
+                        if r0 >= 0:
+                            if c0 >= 0:
+                                image[r0, c0] += w * (1 - fc) * (1 - fr)
+                            if c0 + 1 < cols:
+                                image[r0, c0 + 1] += w * fc * (1 - fr)
+                        if r0 + 1 < rows:
+                            if c0 >= 0:
+                                image[r0 + 1, c0] += w * (1 - fc) * fr
+                            if c0 + 1 < cols:
+                                image[r0 + 1, c0 + 1] += w * fc * fr
 
 
 def _gradients(images: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
@@ -273,6 +313,14 @@ class FixedView:
     mask: np.ndarray
     background_scale: float = 0.0     # image / DRR units of the still bodies' DRR taken out of gx, gy
     moving_threshold: float = 0.0
+
+    @cached_property
+    def mask_pixels(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Rows, columns and fixed unit gradients (gx, gy) of the mask's pixels, as GO reads them; taken
+        at the first GO call, when :func:`prepare_view` has finished the view."""
+        rows, cols = np.nonzero(self.mask)
+        return (rows.astype(np.int64), cols.astype(np.int64), self.gx[rows, cols].astype(np.float32),
+                self.gy[rows, cols].astype(np.float32))
 
     def projection(self, geometry: CArmGeometry | None = None) -> np.ndarray:
         """The 3x4 projection of ``geometry`` (default: this view's) onto the ROI's pixels."""
@@ -361,10 +409,9 @@ def gradient_orientation(view: FixedView, drrs: np.ndarray) -> np.ndarray:
     (module doc). The same Gaussian-derivative gradients as :func:`_gradients` (reflected borders), fused
     with the GO sum in one pass per DRR and evaluated only at the mask's pixels."""
     smooth, derivative = _gaussian_taps(view.sigma_px)
-    rows, cols = np.nonzero(view.mask)
+    rows, cols, fixed_gx, fixed_gy = view.mask_pixels
     scores = np.zeros(len(drrs))
-    _go_kernel(np.ascontiguousarray(drrs, dtype=np.float32), smooth, derivative, rows.astype(np.int64),
-               cols.astype(np.int64), view.gx[rows, cols].astype(np.float32), view.gy[rows, cols].astype(np.float32),
+    _go_kernel(np.ascontiguousarray(drrs, dtype=np.float32), smooth, derivative, rows, cols, fixed_gx, fixed_gy,
                np.float32(view.moving_threshold ** 2), scores)
     return scores / max(len(rows), 1)
 
@@ -425,15 +472,17 @@ def _go_kernel(drrs, smooth, derivative, rows, cols, fixed_gx, fixed_gy, thresho
         scores[k] = total
 
 
-def _score(views: list[FixedView], bodies: list[Body], poses: np.ndarray, projections, chunk: int) -> np.ndarray:
+def _score(views: list[FixedView], bodies: list[Body] | PackedSamples, poses: np.ndarray, projections,
+           chunk: int) -> np.ndarray:
     """Mean GO over ``views`` of candidates ``poses`` (K, B, 4, 4); ``projections``: per view (3, 4) or
     (K, 3, 4). Candidates are rendered ``chunk`` at a time to bound memory."""
+    packed = bodies if isinstance(bodies, PackedSamples) else pack_samples(bodies)
     score = np.zeros(poses.shape[0])
     for view, projection in zip(views, projections):
         projection = np.broadcast_to(projection, (poses.shape[0], 3, 4))
         for start in range(0, poses.shape[0], chunk):
             part = slice(start, start + chunk)
-            drrs = splat_drrs(bodies, poses[part], projection[part], view.shape, view.geometry.pixel_size)
+            drrs = splat_drrs(packed, poses[part], projection[part], view.shape, view.geometry.pixel_size)
             score[part] += gradient_orientation(view, drrs)
     return score / len(views)
 
@@ -467,10 +516,11 @@ def solve_rigid(views: list[FixedView], bodies: list[Body], initial: np.ndarray,
                 np.maximum(np.degrees(np.arccos(cosine)) / bound[1] - 1, 0)).sum(axis=1)
 
     projections = [v.projection() for v in views]
+    packed = pack_samples(bodies)
 
     def objective(x):
         poses = poses_of(x)
-        return -_score(views, bodies, poses, projections, settings.chunk) + excess(poses)
+        return -_score(views, packed, poses, projections, settings.chunk) + excess(poses)
 
     best, value, start = cma_minimise(objective, 6 * count, _rigid_stds(count, sigma_mm, sigma_deg),
                                       level.population, level.max_generations, seed)
@@ -484,10 +534,11 @@ def solve_geometry_9dof(view: FixedView, bodies: list[Body], level: Level, setti
     the detector rotation at ``level.sigma_deg``. Returns the geometry, final GO, starting GO."""
     identity = np.tile(np.eye(4), (1, len(bodies), 1, 1))
     stds = [level.sigma_mm] * 6 + [np.radians(level.sigma_deg)] * 3
+    packed = pack_samples(bodies)
 
     def objective(x):
         projections = np.stack([view.projection(view.geometry.perturbed(p)) for p in x])
-        return -_score([view], bodies, np.repeat(identity, len(x), axis=0), [projections], settings.chunk)
+        return -_score([view], packed, np.repeat(identity, len(x), axis=0), [projections], settings.chunk)
 
     best, value, start = cma_minimise(objective, 9, stds, level.population, level.max_generations, seed)
     return view.geometry.perturbed(best), -value, -start
