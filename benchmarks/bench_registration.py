@@ -88,6 +88,28 @@ def run_case(folder: Path, settings: RegistrationSettings, names=("ap", "inlet")
 
 
 NOTES = """
+## Session 6: a faster splatting kernel
+
+Profile of two warm registrations (cases 001 and 002, cProfile, idle machine): splatting 8.4 s and the GO
+kernel 4.2 s of 22.3 s. The splatting loop looked up each sample's body matrix and projected and spread
+one sample at a time (70 M samples/s on one core). It now reads x, y, z as separate arrays, takes each
+body's matrix once, and projects a block of 1024 samples (a loop that vectorises) before spreading them:
+129 M samples/s on one core, 259 M on two, on a 300 k-sample test cloud. The samples are packed once per
+CMA-ES search, and each view's GO mask pixels once per view.
+
+| version (register_files, warm process, idle) | case 001 wall s | case 002 wall s | 40 cases wall s |
+|---|---|---|---|
+| session 5 | 11.6 | 10.7 | 11.46 +- 1.36 |
+| splatting kernel by blocks, samples packed once | 9.9 | 8.3 | |
+| + GO mask pixels taken once per view | 9.3 | 7.8 | 8.32 +- 0.81 (the table above) |
+
+Accuracy is that of session 5 within the CMA-ES noise that a different float summation order brings:
+0.83 / 0.82 (median 0.47 / 0.44) against 0.85 / 0.78 (0.50 / 0.43), geometry 0.39 against 0.41 mm,
+success 97 against 98%. Three fragments failed here and two before; of the seven fragments that failed
+or erred over 2 deg in either run, three got better and four worse. The new failure (case_034 fragment 22,
+51 ml: 7.56 mm / 13.7 deg, flagged reliable) is a false optimum of GO, not of the search: its GO at
+the found pose beats the true pose at every level with the solved geometry (2x: 0.2508 vs 0.2085) and
+at 4x and 2x with the true geometry too (0.247 vs 0.243); seed 1 ends near it (10.4 mm / 15.0 deg).
 ## Session 5: both cores, and what did not pay
 
 The cases are rebuilt from the leave-one-out study's case folders (same simulator, subject, category
