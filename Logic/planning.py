@@ -21,7 +21,8 @@ The adaptive planner (:class:`AdaptivePlanner`, :func:`plan`), in the patient's 
    shape fitted rigidly to the fragment that stays, and its other fragments registered to it by size.
 2. Dislocated bones (given, or :func:`detect_dislocated`): their template pose from the pose model's
    posterior given the bones that stay (stage 3, Eq. 7, ``template.infer_poses``), refined where the
-   bone meets them (:func:`refine_at_joints`: the posterior as prior, the template's joint gaps as data).
+   bones meet them and, two dislocated innominates, each other at the symphysis (:func:`refine_at_joints`,
+   all dislocated bones in one search: the posterior as prior, the template's joint gaps as data).
 3. Their fragments, largest first, registered to the template left by the others (the study's
    initialisation), then Table 1's loop: stage 2 for the dislocated bones, stage 1 for every moving
    fragment jointly, until Eq. (8) (with its constant terms) improves by less than ``tolerance``.
@@ -368,7 +369,7 @@ class SoftSum:
 
 def posed(image: SoftImage, motion: np.ndarray) -> SoftImage:
     """``image`` moved by the 4x4 ``motion`` (rigid or similarity): the same array, read through motion^-1."""
-    return SoftImage(image.array, image.to_index @ invert(motion))
+    return replace(image, to_index=image.to_index @ invert(motion))
 
 
 def voxel_ml(image: SoftImage) -> float:
@@ -489,16 +490,17 @@ JOINT_PATCHES = 20
 
 @dataclass
 class JointPoints:
-    """Surface points of a template bone (template space) facing another bone across a joint, with the
-    gap (mm) the template's mean configuration has there."""
+    """Surface points of a template bone (template space) facing other bones across joints, with the
+    gap (mm) the template's mean configuration has there and the bone each point faces."""
     points: np.ndarray
     gaps: np.ndarray
+    faces: np.ndarray
 
 
 def joint_points(template: tm.Template, bone: int, others, within_mm: float = 6.0, step: int = 2) -> JointPoints:
     """The template bone's surface voxels (every ``step``-th) within ``within_mm`` of one of ``others``
     (bones) in the mean configuration: its sacroiliac facet, and its symphysis if the other innominate
-    is among ``others``."""
+    is among ``others``; each point faces the nearest of ``others``."""
     model = template.shapes[bone]
     distance = tm.psi_reference_image(template, bone)
     values = sitk.GetArrayFromImage(distance)
@@ -506,34 +508,64 @@ def joint_points(template: tm.Template, bone: int, others, within_mm: float = 6.
     thinning = np.zeros(surface.shape, bool)
     thinning[::step, ::step, ::step] = True
     points = apply_transform(model.mean_pose, voxel_centers(distance, surface & thinning))
-    gaps = np.min([tm.psi_at(template, other, None, points) for other in others], axis=0)
+    others = list(others)
+    to_each = np.array([tm.psi_at(template, other, None, points) for other in others])
+    gaps = to_each.min(axis=0)
     near = gaps < within_mm
-    return JointPoints(points[near], np.clip(gaps[near], 0.0, None))
+    faces = np.array(others)[np.argmin(to_each, axis=0)]
+    return JointPoints(points[near], np.clip(gaps[near], 0.0, None), faces[near])
 
 
-def refine_at_joints(pose: np.ndarray, joints: JointPoints, fixed_distance: SoftImage, prior_mm: float,
-                     prior_deg: float, noise_mm: float, settings: OptimiserSettings) -> np.ndarray:
-    """MAP of a dislocated bone's template pose: the SPM's estimate (Eq. 7) as a Gaussian prior (SD
-    ``prior_mm`` and ``prior_deg`` per axis, about the joint points' centre) times a joint-gap
-    likelihood: each joint point, moved, should lie at the template's gap from the bones that stay
-    (``fixed_distance``: their signed distance, mm), residual SD ``noise_mm`` (truncated at 5 mm). The
-    points of one facet are not independent: the mean squared residual counts as ``JOINT_PATCHES``
-    observations."""
-    if len(joints.points) < 10:
-        return pose
-    moved = apply_transform(pose, joints.points)
-    centre = moved.mean(0)
+def template_distance(template: tm.Template, bone: int, v=None, fill_mm: float = 30.0) -> SoftImage:
+    """psi(v) of one bone as a signed distance (mm) in template space: its reference grid, read through
+    the bone's mean pose."""
+    distance = tm.psi_reference_image(template, bone, v)
+    to_physical = template.shapes[bone].mean_pose @ index_to_physical_matrix(distance)
+    return SoftImage(sitk.GetArrayFromImage(distance).astype(np.float32), invert(to_physical), fill=fill_mm)
+
+
+def refine_at_joints(poses: dict, joints: dict, fixed_distance: SoftImage, partners: dict, prior_mm: float,
+                     prior_deg: float, noise_mm: float, settings: OptimiserSettings) -> dict:
+    """MAP of the dislocated bones' template poses, jointly: the SPM's estimates (Eq. 7, ``poses``
+    {bone: 4x4}) as Gaussian priors (SD ``prior_mm`` and ``prior_deg`` per axis, about each bone's joint
+    points' centre) times a joint-gap likelihood: each joint point (``joints`` {bone: JointPoints}),
+    moved, should lie at the template's gap from the bone it faces: the bones that stay through
+    ``fixed_distance`` (their signed distance, mm), another dislocated bone through its template
+    distance ``partners[bone]`` (:func:`template_distance`) at that bone's candidate pose (so two
+    dislocated innominates meet at the symphysis). Residual SD ``noise_mm`` (truncated at 5 mm); the
+    points of one bone are not independent: their mean squared residual counts as ``JOINT_PATCHES``
+    observations. Bones with fewer than 10 joint points keep their estimate."""
+    bones = [b for b in poses if len(joints[b].points) >= 10]
+    if not bones:
+        return dict(poses)
+    moved = {b: apply_transform(poses[b], joints[b].points) for b in bones}
+    centres = {b: moved[b].mean(0) for b in bones}
     scale = np.array([prior_mm] * 3 + [np.radians(prior_deg)] * 3)
 
     def objective(x):
-        matrices = rigid_matrix(x, centre)
-        residual = fixed_distance.sample(moved, matrices) - joints.gaps[None]
-        data = JOINT_PATCHES * np.mean(np.minimum(residual ** 2, 25.0), axis=1) / noise_mm ** 2
-        return data + np.sum((x / scale) ** 2, axis=1)
+        x = x.reshape(len(x), len(bones), 6)
+        motions = {b: rigid_matrix(x[:, n], centres[b]) for n, b in enumerate(bones)}
+        total = np.sum((x / scale) ** 2, axis=(1, 2))
+        for b in bones:
+            residual = np.empty((len(x), len(moved[b])))
+            for other in np.unique(joints[b].faces):
+                facing = joints[b].faces == other
+                if other in partners:  # a dislocated partner: its template, where its candidate puts it
+                    pose = motions[other] @ poses[other] if other in motions else poses[other][None]
+                    size = np.cbrt(np.linalg.det(pose[:, :3, :3]))[:, None]
+                    distance = size * partners[other].sample(moved[b][facing], invert(pose) @ motions[b])
+                else:
+                    distance = fixed_distance.sample(moved[b][facing], motions[b])
+                residual[:, facing] = distance - joints[b].gaps[facing]
+            total += JOINT_PATCHES * np.mean(np.minimum(residual ** 2, 25.0), axis=1) / noise_mm ** 2
+        return total
 
-    best, _, _ = cma_minimise(objective, 6, scale.tolist(), settings.population, settings.max_generations,
-                              settings.seed, tolfun=1e-4)
-    return rigid_matrix(best, centre) @ pose
+    best, _, _ = cma_minimise(objective, 6 * len(bones), scale.tolist() * len(bones), settings.population,
+                              settings.max_generations, settings.seed, tolfun=1e-4)
+    refined = dict(poses)
+    for n, b in enumerate(bones):
+        refined[b] = rigid_matrix(best[6 * n:6 * n + 6], centres[b]) @ poses[b]
+    return refined
 
 
 # --- the adaptive planner (section 3.2.2, Table 1) ----------------------------------------------------
@@ -746,8 +778,8 @@ class AdaptivePlanner:
 
     def _infer_dislocated(self) -> None:
         """Stage 3 (Eq. 7): the dislocated bones' poses from those of the bones that stay (without
-        ``adapt_pose``: the mean configuration placed on them); then, with ``joints``, each refined
-        where it meets the bones that stay (:func:`refine_at_joints`).
+        ``adapt_pose``: the mean configuration placed on them); then, with ``joints``, refined together
+        where they meet the bones that stay and each other (:func:`refine_at_joints`).
 
         Its input, the bones that stay, converges in the initialisation (their fragments do not move),
         so Table 1's stage 3 would return the same poses every round: it runs once."""
@@ -758,13 +790,16 @@ class AdaptivePlanner:
         if s.joints and self._fixed_distance is None:
             members = [(self.fragments[i].label, self.poses[i]) for b in self.staying for i in self.by_bone[b]]
             self._fixed_distance = union_distance(self.labels, self.array, members, s.grid_mm)
-        for bone in self.dislocated:
-            pose = estimate[bone]
-            if s.joints:
-                joints = joint_points(self.template, bone, self.staying)
-                pose = refine_at_joints(pose, joints, self._fixed_distance, s.joint_prior_mm, s.joint_prior_deg,
-                                        s.joint_noise_mm, s.pose_optimiser)
-            self.template_poses[bone] = pose
+        poses = {bone: estimate[bone] for bone in self.dislocated}
+        if s.joints:
+            partners = [b for b in self.dislocated if b != SACRUM]  # two innominates meet at the symphysis
+            partners = partners if len(partners) > 1 else []
+            joints = {b: joint_points(self.template, b, list(self.staying) + [o for o in partners if o != b])
+                      for b in self.dislocated}
+            distances = {b: template_distance(self.template, b, self.shapes.get(b)) for b in partners}
+            poses = refine_at_joints(poses, joints, self._fixed_distance, distances, s.joint_prior_mm,
+                                     s.joint_prior_deg, s.joint_noise_mm, s.pose_optimiser)
+        self.template_poses.update(poses)
 
     def _target(self, grid: sitk.Image) -> SoftImage:
         bones = [b for b in self.template.bones if b in self.by_bone]

@@ -16,7 +16,7 @@ import SimpleITK as sitk
 from fracture_reduction.logic import io, planning
 from fracture_reduction.logic import template as tm
 from fracture_reduction.logic.errors import InputError
-from fracture_reduction.logic.geometry import compose, invert, resample_image, rigid_matrix, rigid_params, \
+from fracture_reduction.logic.geometry import apply_transform, compose, invert, resample_image, rigid_matrix, rigid_params, \
     transform_error, voxel_centers
 from fracture_reduction.logic.simulation.anatomy import LEFT_INNOMINATE, RIGHT_INNOMINATE, SACRUM
 from fracture_reduction.logic.simulation.atlas import AtlasParameters, generate_subject, prepare_reference
@@ -138,6 +138,44 @@ def test_registration_to_the_healthy_bone_recovers_the_dislocation(case):
     for label, error in errors({f.label: p for f, p in zip(fragments, poses)}, truth).items():
         assert error["translation_mm"] < 2.0 and error["rotation_deg"] < 2.0, (label, error)
 
+
+
+def test_two_dislocated_innominates_are_refined_together_at_the_symphysis(template):
+    """Both innominates dislocated (bilateral): each one's estimate is off by a known motion that the
+    sacroiliac facet barely sees but that opens the symphysis (a turn about the facet). Refined jointly,
+    each innominate's symphysis also has to meet the other's: the symphysis comes back to the template's
+    gap and both poses come closer to the truth than when each is refined against the sacrum alone."""
+    truth = tm.mean_configuration(template)
+    sacrum = planning.posed(planning.template_distance(template, SACRUM), truth[SACRUM])
+    innominates = (RIGHT_INNOMINATE, LEFT_INNOMINATE)
+    joints = {b: planning.joint_points(template, b, [SACRUM, o]) for b, o in zip(innominates, innominates[::-1])}
+    off = {}
+    for b, angle in zip(innominates, (0.05, -0.05)):  # ~3 deg about the anterior-posterior axis
+        facet = apply_transform(truth[b], joints[b].points[joints[b].faces == SACRUM]).mean(0)
+        off[b] = rigid_matrix([0, 0, 0, 0, angle, 0], facet) @ truth[b]
+    partners = {b: planning.template_distance(template, b) for b in innominates}
+    settings = planning.OptimiserSettings(population=16, sigma_mm=2.0, sigma_deg=2.0, max_generations=80)
+    together = planning.refine_at_joints(off, joints, sacrum, partners, 2.0, 2.0, 1.0, settings)
+    alone = {b: planning.refine_at_joints({b: off[b]}, {b: planning.joint_points(template, b, [SACRUM])},
+                                          sacrum, {}, 2.0, 2.0, 1.0, settings)[b] for b in innominates}
+
+    def symphysis_rms(poses):
+        b, o = innominates
+        facing = joints[b].faces == o
+        points = apply_transform(poses[b], joints[b].points[facing])
+        distance = partners[o].sample(points, invert(poses[o])[None])[0]
+        return float(np.sqrt(np.mean((distance - joints[b].gaps[facing]) ** 2)))
+
+    def error(poses, b):  # at the bone's centroid
+        distance = tm.psi_reference_image(template, b)
+        inside = voxel_centers(distance, sitk.GetArrayFromImage(distance) < 0)
+        centre = apply_transform(truth[b] @ template.shapes[b].mean_pose, inside).mean(0)
+        return transform_error(compose(poses[b], invert(truth[b])), centre)
+
+    assert symphysis_rms(together) < 0.5 * symphysis_rms(off) and symphysis_rms(together) < 1.0
+    for b in innominates:
+        assert error(together, b)["translation_mm"] < 0.5 * error(off, b)["translation_mm"], b
+        assert error(together, b)["translation_mm"] < error(alone, b)["translation_mm"], b
 
 # --- the mirror baseline and the plan folder ----------------------------------------------------------
 

@@ -235,7 +235,45 @@ NOTES = [
     "independently of the other bones, and that turn barely moves the joints. Observed poses from the "
     "planner's own similarity fit (:func:`planning.fit_bone_pose`) or from the template's elastix fit "
     "(`template.fit_to_labels`) give the same posterior: subject 1, right innominate hidden, 4.03 mm / "
-    "4.34 deg and 4.16 mm / 3.96 deg (the planner's fit scales ~1 % smaller than elastix's).", ""]
+    "4.34 deg and 4.16 mm / 3.96 deg (the planner's fit scales ~1 % smaller than elastix's).", "",
+    "## Session 5 (2026-12-15): the joints' fixed side, measured and not changed",
+    '',
+    "`refine_at_joints` puts the dislocated bone's facets at the template's gaps from the bones that stay. Those",
+    'bones enter as the signed distance of their segmented fragments. A variant took it from the fitted',
+    'template bones (their SSM shape at their fitted pose) instead. The aim was that a piece of the dislocated',
+    'bone that the segmentation gave the sacrum would not move the joints. Adaptive plan error of the dislocated',
+    'fragments (planned with 2 cores idle; each row is one run, CMA-ES noise included):',
+    '',
+    "| joints' fixed side | study CMF labels, unilateral-2 0-21 + unilateral-3 0-5 (62 fragments), mean / median mm | ground-truth labels, unilateral-2 0-11 (24), mean / median mm | test phantom with 6 mL of the dislocated iliac wing labelled sacrum, fragments 11 / 12, mm |",
+    '|---|---|---|---|',
+    '| segmented fragments (unchanged) | 6.34 / 4.70 | 3.85 / 3.8 | 2.3 / 3.3 |',
+    '| fitted template bones | 5.64 / 4.65 | 3.86 / 3.3 | 6.8 / 6.1 |',
+    '',
+    'The study cases gain on average, from a few outliers (014 unilateral-2: 11.7 -> 5.8 mm; 006: 7.6 -> 2.3;',
+    '021: 23 -> 14). One new flip appears (005 unilateral-2 fragment 12: 3.6 mm / 3.9 deg -> 10.3 mm / 46.5 deg),',
+    'and the phantom gets worse, so the code was not changed. 021 unilateral-2 errs 23 mm with CMF labels and',
+    '2.8 mm with the ground truth. Its CMF segmentation gave 23 mL of the dislocated left innominate to the sacrum',
+    'and 9 mL of the right innominate to fragment 11.',
+    '',
+    '## Session 6 (2026-12-15): two dislocated innominates refined together',
+    '',
+    "In a bilateral fracture neither innominate stays, so the joints' refinement saw only the sacrum, and the two",
+    'symphyseal faces were placed independently. `refine_at_joints` now refines every dislocated bone in one',
+    "CMA-ES search: a joint point that faces another dislocated bone is compared with that bone's template",
+    "(mean shape) at its candidate pose, so the two innominates must meet at the template's symphysis gap. With",
+    'one dislocated bone the search is the one before. Ground-truth labels, bilateral-2, subjects 1-12 (48',
+    'fragments), 2 cores, each row one run:',
+    '',
+    "| innominates' joints | mean mm / deg | median mm / deg | within 5 mm and 5 deg |",
+    '|---|---|---|---|',
+    '| each against the sacrum (session 5) | 5.57 / 4.90 | 5.19 / 4.62 | 33% |',
+    '| together, meeting at the symphysis | 5.34 / 4.94 | 5.04 / 4.61 | 35% |',
+    '',
+    '10 of the 12 cases improve (mean per case -0.23 mm, SD over fragments 0.95 mm). The rotation does not: the',
+    "generator's sacral nod (SD 4 deg, a turn of the sacrum about the left-right axis through its sacroiliac",
+    'joints, relative to both innominates) moves neither sacroiliac gap, and with both innominates dislocated',
+    'nothing else in the case observes it, so the inferred innominates share that error (5 deg mean).',
+    '']
 
 
 def parse_subjects(text: str) -> list[int]:
