@@ -42,7 +42,8 @@ surface), then at
 the CT's resolution within a coarse voxel of the coarse boundaries (two inside the bone for fracture
 lines), and where the CT looks like soft tissue inside the coarse bone. Each label's flows live only
 where it is a candidate; its known neighbours enter as boundary terms. Iterations stop when the flow
-residual stops falling. Each label then keeps the pieces connected to its seeds (an orphan joins the
+residual stops falling; they run as compiled loops (numba) over label-nodes, edges and voxels, shared
+out among the cores. Each label then keeps the pieces connected to its seeds (an orphan joins the
 fragment it touches most) and its enclosed cavities (marrow) are filled.
 
 **Region-grow (baseline, Fornaro et al. 2010).** Adaptive (Otsu) threshold of cortical bone in the region
@@ -64,8 +65,8 @@ import dataclasses
 import logging
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
-import scipy.sparse as sparse
 import SimpleITK as sitk
 from scipy import ndimage
 
@@ -302,18 +303,23 @@ def geodesic_distance(speed: np.ndarray, spacing, seeds_kji: np.ndarray, stop: f
 class BandGraph:
     """All labels' domains stacked: label-node ``j`` is band voxel ``node[j]`` of label ``label_index[j]``.
 
-    ``grad`` maps label-node values to flows on the edges between face neighbours of one label's domain
-    (forward differences / spacing, rows ordered by node); ``div = -grad^T``; ``incident`` sums half the
-    squared flows of a node's edges; ``edge_mean`` averages a node value onto its edges; ``gather``
-    sums label-node values per band voxel. ``boundary`` [label-node] holds the regulariser's pull of the
-    voxels outside a domain (their u is known), to be added to the costs per unit of alpha."""
+    Edges join face neighbours of one label's domain: edge e runs from node ``tail[e]`` to ``head[e]``
+    with ``weight[e]`` = 1 / spacing along it (grad u on e = weight (u[head] - u[tail])), ordered by
+    tail. Node j's edges are ``node_edges[node_edge_start[j]:node_edge_start[j + 1]]``, with
+    ``node_edge_sign`` = +weight where j is the tail and -weight where it is the head (so div q = sum
+    sign q = -grad^T q). Band voxel v's label-nodes are ``voxel_nodes[voxel_start[v]:voxel_start[v + 1]]``.
+    ``boundary`` [label-node] holds the regulariser's pull of the voxels outside a domain (their u is
+    known), to be added to the costs per unit of alpha."""
     node: np.ndarray
     label_index: np.ndarray
-    grad: sparse.csr_matrix
-    div: sparse.csr_matrix
-    incident: sparse.csr_matrix
-    edge_mean: sparse.csr_matrix
-    gather: sparse.csr_matrix
+    tail: np.ndarray
+    head: np.ndarray
+    weight: np.ndarray
+    node_edge_start: np.ndarray
+    node_edges: np.ndarray
+    node_edge_sign: np.ndarray
+    voxel_start: np.ndarray
+    voxel_nodes: np.ndarray
     boundary: np.ndarray
     band_size: int
     step: float
@@ -365,20 +371,24 @@ def band_graph(band_flat: np.ndarray, domains: list[np.ndarray], shape, spacing,
     a = np.concatenate([e[0] for e in edge_blocks])
     b = np.concatenate([e[1] for e in edge_blocks])
     weight = np.concatenate([e[2] for e in edge_blocks]).astype(np.float32)
-    order = np.argsort(a, kind="stable")  # edges by node: a node's flows sit together in memory
+    order = np.argsort(a, kind="stable")  # edges by tail: a node's flows sit together in memory
     a, b, weight = a[order], b[order], weight[order]
-    edges = len(a)
-    rows = np.repeat(np.arange(edges), 2)
-    cols = np.stack([a, b], 1).ravel()
-    grad = sparse.csr_matrix((np.stack([-weight, weight], 1).ravel(), (rows, cols)), shape=(edges, offset))
-    halves = sparse.csr_matrix((np.full(2 * edges, 0.5, np.float32), (rows, cols)), shape=(edges, offset))
+    edges = np.arange(len(a))
+    ends = np.concatenate([a, b])
+    by_node = np.argsort(ends, kind="stable")
     node = np.concatenate(nodes)
-    gather = sparse.csr_matrix((np.ones(offset, np.float32), (node, np.arange(offset))),
-                               shape=(len(band_flat), offset))
+    by_voxel = np.argsort(node, kind="stable")
     # step below 2 / ||grad||^2 = 2 / (4 sum 1/h^2) (Yuan et al. use 0.11 at unit spacing)
     step = 0.33 / float(np.sum(1.0 / spacing_zyx ** 2))
-    return BandGraph(node, np.concatenate(labels), grad, (-grad.T).tocsr(), halves.T.tocsr(), halves, gather,
-                     np.concatenate(boundary), len(band_flat), step)
+    return BandGraph(node, np.concatenate(labels), a.astype(np.int64), b.astype(np.int64), weight,
+                     _starts(ends, offset), np.concatenate([edges, edges])[by_node].astype(np.int64),
+                     np.concatenate([weight, -weight])[by_node], _starts(node, len(band_flat)),
+                     by_voxel.astype(np.int64), np.concatenate(boundary), len(band_flat), step)
+
+
+def _starts(owners: np.ndarray, count: int) -> np.ndarray:
+    """CSR row starts (count + 1,) of entries sorted by ``owners`` (values in [0, count))."""
+    return np.concatenate([[0], np.cumsum(np.bincount(owners, minlength=count))]).astype(np.int64)
 
 
 def continuous_max_flow(graph: BandGraph, costs: np.ndarray, alpha: np.ndarray, u0: np.ndarray | None = None,
@@ -391,52 +401,78 @@ def continuous_max_flow(graph: BandGraph, costs: np.ndarray, alpha: np.ndarray, 
     iterations the mean flow residual ``|div q_i - ps + p_i|`` is measured; the loop stops when it is
     below ``tolerance`` or has not fallen by 1% in ``patience`` checks. Returns ``u`` per label-node and
     ``{"iterations", "residual"}``."""
-    node, size = graph.node, graph.band_size
-    count = np.asarray(graph.gather.sum(axis=1)).ravel().astype(np.float32)
-    costs = costs.astype(np.float32)
-    alpha = alpha.astype(np.float32)
-    ps = np.full(size, np.inf, np.float32)
+    node = graph.node
+    count = np.diff(graph.voxel_start).astype(np.float32)
+    costs = np.ascontiguousarray(costs, np.float32)
+    alpha = np.ascontiguousarray(alpha, np.float32)
+    ps = np.full(graph.band_size, np.inf, np.float32)
     np.minimum.at(ps, node, costs)  # the source saturates the cheapest sink (Yuan et al.)
     p = ps[node].copy()
     u = np.zeros_like(costs) if u0 is None else u0.astype(np.float32).copy()
-    q = np.zeros(graph.grad.shape[0], np.float32)
+    q = np.zeros(len(graph.tail), np.float32)
     div = np.zeros_like(costs)
-    inv_cc, cc32, step = np.float32(1.0 / cc), np.float32(cc), np.float32(graph.step)
-    shift = np.float32(1.0 / cc) / count
+    shift = (np.float32(1.0 / cc) / count).astype(np.float32)
     best, stalled, error, iteration = np.inf, 0, np.inf, 0
-    for iteration in range(1, max_iterations + 1):
-        ps_node = ps[node]
-        scaled_u = u * inv_cc
-        work = div + p
-        work -= ps_node
-        work -= scaled_u
-        q += step * (graph.grad @ work)
-        norm = np.sqrt(graph.incident @ (q * q))
-        np.maximum(norm, np.float32(1e-12), out=norm)
-        np.divide(alpha, norm, out=norm)
-        np.minimum(norm, np.float32(1.0), out=norm)
-        q *= graph.edge_mean @ norm
-        div = graph.div @ q
-        np.subtract(ps_node, div, out=p)
-        p += scaled_u
-        np.minimum(p, costs, out=p)
-        work = p + div
-        work -= scaled_u
-        ps = graph.gather @ work
-        ps /= count
-        ps += shift
-        residual = div - ps[node]
-        residual += p
-        u -= cc32 * residual
-        if iteration % check_every == 0:
-            error = float(np.mean(np.abs(residual)))
-            if error < best * 0.99:
-                best, stalled = error, 0
-            else:
-                stalled += 1
-            if error < tolerance or stalled >= patience:
-                break
-    return u, {"iterations": iteration, "residual": error}
+    while iteration < max_iterations:
+        steps = min(check_every, max_iterations - iteration)
+        error = _max_flow_iterations(steps, node, graph.tail, graph.head, graph.weight, graph.node_edge_start,
+                                     graph.node_edges, graph.node_edge_sign, graph.voxel_start, graph.voxel_nodes,
+                                     costs, alpha, count, shift, np.float32(graph.step), np.float32(cc),
+                                     ps, p, u, q, div, np.empty_like(costs), np.empty_like(costs))
+        iteration += steps
+        if steps < check_every:
+            break
+        if error < best * 0.99:
+            best, stalled = error, 0
+        else:
+            stalled += 1
+        if error < tolerance or stalled >= patience:
+            break
+    return u, {"iterations": iteration, "residual": float(error)}
+
+
+@numba.njit(cache=True, fastmath=True, parallel=True)
+def _max_flow_iterations(steps, node, tail, head, weight, node_edge_start, node_edges, node_edge_sign,
+                         voxel_start, voxel_nodes, costs, alpha, count, shift, step, cc,
+                         ps, p, u, q, div, work, scale):
+    """``steps`` iterations of :func:`continuous_max_flow` in place (ps per band voxel; p, u, div per
+    label-node; q per edge): a gradient step on the spatial flows q, their projection onto |q| <= alpha,
+    the sink flows p <= C, the source flow ps, and the multiplier update u -= cc (div q - ps + p).
+    Each loop runs over nodes, edges or voxels in parallel. Returns the last mean |residual|."""
+    inverse_cc = np.float32(1.0) / cc
+    nodes, edges, voxels = node.shape[0], tail.shape[0], ps.shape[0]
+    error = 0.0
+    for _ in range(steps):
+        for j in numba.prange(nodes):
+            work[j] = div[j] + p[j] - ps[node[j]] - u[j] * inverse_cc
+        for e in numba.prange(edges):
+            q[e] += step * weight[e] * (work[head[e]] - work[tail[e]])
+        for j in numba.prange(nodes):  # |q| at the node: half the squares of its edges' flows
+            total = np.float32(0.0)
+            for k in range(node_edge_start[j], node_edge_start[j + 1]):
+                total += q[node_edges[k]] * q[node_edges[k]]
+            scale[j] = min(alpha[j] / max(np.sqrt(np.float32(0.5) * total), np.float32(1e-12)), np.float32(1.0))
+        for e in numba.prange(edges):
+            q[e] *= np.float32(0.5) * (scale[tail[e]] + scale[head[e]])
+        for j in numba.prange(nodes):
+            total = np.float32(0.0)
+            for k in range(node_edge_start[j], node_edge_start[j + 1]):
+                total += node_edge_sign[k] * q[node_edges[k]]
+            div[j] = total
+            p[j] = min(ps[node[j]] - total + u[j] * inverse_cc, costs[j])
+            work[j] = p[j] + total - u[j] * inverse_cc
+        for v in numba.prange(voxels):
+            total = np.float32(0.0)
+            for k in range(voxel_start[v], voxel_start[v + 1]):
+                total += work[voxel_nodes[k]]
+            ps[v] = total / count[v] + shift[v]
+        error = 0.0
+        for j in numba.prange(nodes):
+            residual = div[j] - ps[node[j]] + p[j]
+            u[j] -= cc * residual
+            error += abs(residual)
+        error /= max(nodes, 1)
+    return error
 
 
 # --- seeds and region of interest ---------------------------------------------------------------
