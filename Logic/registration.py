@@ -6,10 +6,12 @@ Source study section 3.3, Eqs. (9a-b):
    rigid motion, inverted), optionally followed by a 9-DoF refinement (source position, detector
    position, detector rotation: :meth:`CArmGeometry.perturbed`). The pixels around the fragments that
    moved are left out of this step's mask;
-2. bodies (9b): the dislocated bodies' 6-DoF poses T_3D2D(n) (preoperative -> intraoperative) jointly
-   over all views at the first level, then each body on its own (largest first, the others held at
-   their current poses as DRR background) at the finer levels, where a small fragment would otherwise
-   weigh little in the joint score.
+2. bodies (9b): the dislocated bodies' 6-DoF poses T_3D2D(n) (preoperative -> intraoperative) over all
+   views: jointly in the first ``joint_levels`` levels (none by default), else each body on its own
+   (largest first, the others held at their current poses as DRR background), since a small fragment
+   weighs little in a joint score. A body solved on its own may not pass into the others: the share of
+   its samples deep inside them is penalised (:class:`Obstacles`), which rules out poses where a small
+   fragment's edges happen to line up with GO but its bone lies inside a neighbour.
 Both steps are CMA-ES searches (:func:`optimise.cma_minimise`) over a resolution pyramid (``Level``:
 detector binning, sample spacing, population, sigma mm / deg, generations), maximising gradient
 orientation (GO) between the fluoroscopy image and a DRR. A whole population's DRRs are made in one
@@ -99,8 +101,10 @@ class RegistrationSettings:
     below its starting GO, and its motion is inside 90% of the bound. The first ``joint_levels`` levels
     solve all moving bodies jointly, the others each body on its own. Each body's motion from its
     preoperative pose is confined to ``max_translation_mm`` / ``max_rotation_deg`` (a penalty outside;
-    the range of intraoperative motion), so a fragment cannot drift onto a look-alike pose far away. ``chunk``: candidates whose DRRs are held in memory at
-    once."""
+    the range of intraoperative motion), so a fragment cannot drift onto a look-alike pose far away. Fragments
+    do not pass through each other or the still bones: a body solved on its own pays ``overlap_weight``
+    times the fraction of its samples deep inside the others (:class:`Obstacles`) beyond
+    ``overlap_tolerance``. ``chunk``: candidates whose DRRs are held in memory at once."""
     levels: tuple = (Level(8, 3.0, 40, 4.0, 4.0, 20), Level(4, 2.0, 20, 1.0, 1.0, 20), Level(2, 1.0, 12, 0.5, 0.5, 30))
     geometry_sigma_mm: float = 8.0
     geometry_sigma_deg: float = 2.0
@@ -113,6 +117,8 @@ class RegistrationSettings:
     joint_levels: int = 0
     max_translation_mm: float = 25.0
     max_rotation_deg: float = 15.0
+    overlap_weight: float = 5.0
+    overlap_tolerance: float = 0.005
     chunk: int = 25
     seed: int = 0
 
@@ -487,16 +493,68 @@ def _score(views: list[FixedView], bodies: list[Body] | PackedSamples, poses: np
     return score / len(views)
 
 
+@dataclass
+class Obstacles:
+    """Where other bodies are: an occupancy grid (z, y, x) of ``spacing_mm`` voxels from ``origin``,
+    made from their samples (:meth:`of`), for the fraction of a body's samples that would lie inside
+    them (:meth:`fraction`)."""
+    occupied: np.ndarray
+    origin: np.ndarray
+    spacing_mm: float
+
+    @classmethod
+    def of(cls, bodies: list[Body], spacing_mm: float = 2.0) -> Obstacles:
+        """The bodies' samples marked on a grid at least as coarse as their spacing, closed by one voxel
+        so that sparse samples still fill the inside, then eroded by one: only a sample more than a
+        voxel deep inside counts, not one at a contact surface (touching fragments, label borders)."""
+        points = np.concatenate([b.points for b in bodies]).astype(np.float64)
+        spacing = max(spacing_mm, max(b.spacing_mm for b in bodies))
+        origin = points.min(axis=0) - 2 * spacing
+        index = np.floor((points - origin) / spacing).astype(np.int64)[:, ::-1]
+        occupied = np.zeros(tuple(index.max(axis=0) + 3), bool)
+        occupied[tuple(index.T)] = True
+        return cls(ndimage.binary_erosion(ndimage.binary_closing(occupied)), origin, spacing)
+
+    def fraction(self, points: np.ndarray, poses: np.ndarray) -> np.ndarray:
+        """(K,): the fraction of ``points`` (N, 3) moved by each of ``poses`` (K, 4, 4) that is occupied."""
+        # the poses in grid units: continuous (x, y, z) index = (pose @ point - origin) / spacing
+        to_grid = np.asarray(poses, np.float64).copy()
+        to_grid[:, :3, 3] -= self.origin
+        to_grid[:, :3] /= self.spacing_mm
+        fraction = np.zeros(len(to_grid))
+        _occupied_fraction(self.occupied, to_grid, np.ascontiguousarray(points, np.float64), fraction)
+        return fraction
+
+
+@numba.njit(cache=True, parallel=True)
+def _occupied_fraction(occupied, to_grid, points, fraction):
+    """fraction[k] = the share of ``points`` whose grid voxel under ``to_grid[k]`` is ``occupied``."""
+    nz, ny, nx = occupied.shape
+    for k in numba.prange(to_grid.shape[0]):
+        m = to_grid[k]
+        hits = 0
+        for n in range(points.shape[0]):
+            x, y, z = points[n, 0], points[n, 1], points[n, 2]
+            i = int(np.floor(m[0, 0] * x + m[0, 1] * y + m[0, 2] * z + m[0, 3]))
+            j = int(np.floor(m[1, 0] * x + m[1, 1] * y + m[1, 2] * z + m[1, 3]))
+            l = int(np.floor(m[2, 0] * x + m[2, 1] * y + m[2, 2] * z + m[2, 3]))
+            if 0 <= i < nx and 0 <= j < ny and 0 <= l < nz and occupied[l, j, i]:
+                hits += 1
+        fraction[k] = hits / max(points.shape[0], 1)
+
+
 def _rigid_stds(count: int, sigma_mm: float, sigma_deg: float) -> list[float]:
     return ([sigma_mm] * 3 + [np.radians(sigma_deg)] * 3) * count
 
 
 def solve_rigid(views: list[FixedView], bodies: list[Body], initial: np.ndarray, level: Level,
-                settings: RegistrationSettings, sigma_mm: float, sigma_deg: float, seed: int, bound=None):
+                settings: RegistrationSettings, sigma_mm: float, sigma_deg: float, seed: int, bound=None,
+                obstacles: Obstacles | None = None):
     """Jointly optimise the rigid poses of ``bodies`` (starting at ``initial`` (B, 4, 4)), each a
     rotation about its current centroid then a translation, for the mean GO over ``views``.
     ``bound`` (mm, deg): candidate poses whose motion (the pose itself: centroid displacement and
-    rotation angle) exceeds it are penalised in proportion to the excess.
+    rotation angle) exceeds it are penalised in proportion to the excess. ``obstacles`` (one body
+    only): the other bodies, penalised as ``RegistrationSettings.overlap_weight`` says.
     Returns poses (B, 4, 4), final GO, starting GO."""
     count = len(bodies)
     centers = [apply_transform(initial[b], bodies[b].centroid)[0] for b in range(count)]
@@ -515,12 +573,19 @@ def solve_rigid(views: list[FixedView], bodies: list[Body], initial: np.ndarray,
         return (np.maximum(np.linalg.norm(moved, axis=-1) / bound[0] - 1, 0) +
                 np.maximum(np.degrees(np.arccos(cosine)) / bound[1] - 1, 0)).sum(axis=1)
 
+    def overlap(poses):
+        if obstacles is None:
+            return 0.0
+        points = bodies[0].points[::max(1, len(bodies[0].points) // 2000)]
+        inside = obstacles.fraction(points, poses[:, 0])
+        return settings.overlap_weight * np.maximum(inside - settings.overlap_tolerance, 0.0)
+
     projections = [v.projection() for v in views]
     packed = pack_samples(bodies)
 
     def objective(x):
         poses = poses_of(x)
-        return -_score(views, packed, poses, projections, settings.chunk) + excess(poses)
+        return -_score(views, packed, poses, projections, settings.chunk) + excess(poses) + overlap(poses)
 
     best, value, start = cma_minimise(objective, 6 * count, _rigid_stds(count, sigma_mm, sigma_deg),
                                       level.population, level.max_generations, seed)
@@ -657,8 +722,13 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
                                                 poses[index][None], others) for k, (image, _) in enumerate(views)])
                     if not fixed:  # outside every detector: left where it was, flagged below
                         continue
+                    # the others as obstacles, from samples no finer than the obstacles' 2 mm grid
+                    coarse = max(level.sample_mm, 2.0)
+                    obstacles = Obstacles.of([sample(reference, coarse)] + [
+                        _moved(sample([moving[i]], coarse, moving[i]), poses[i]) for i in range(len(moving))
+                        if i != index]) if settings.overlap_weight else None
                     pose, after, before = solve_rigid(fixed, [bodies[index]], poses[index][None], level, settings,
-                                                      level.sigma_mm, level.sigma_deg, seed + index, bound)
+                                                      level.sigma_mm, level.sigma_deg, seed + index, bound, obstacles)
                     poses[index] = pose[0]
                     result.scores[f"body_{moving[index]}_{level.downsample}x"] = (before, after)
         for index, label in enumerate(moving):

@@ -137,6 +137,21 @@ def test_population_drrs_equal_one_by_one(phantom):
         np.testing.assert_allclose(together[k], single, rtol=1e-5, atol=1e-7)
 
 
+
+def test_obstacles_measure_how_much_of_a_body_lies_inside_the_others(phantom):
+    """Block 1 as the obstacle: block 2 where it is overlaps nothing; moved onto block 1's centre it lies
+    inside but for what sticks out (block 2 spans 25 voxels in y, block 1 only 20; its x and z spans
+    fit) and block 1's rim, a grid voxel deep, that does not count."""
+    ct, labels = phantom
+    sample = reg.Sampler(labels, ct)
+    obstacle, moving = sample([1], 1.5), sample([2], 1.5)
+    onto = np.eye(4)
+    onto[:3, 3] = obstacle.centroid - moving.centroid
+    fraction = reg.Obstacles.of([obstacle]).fraction(moving.points, np.stack([np.eye(4), onto]))
+    assert fraction[0] < 0.02, fraction
+    assert 0.7 < fraction[1] < 0.9, fraction
+
+
 def test_fused_gradient_orientation_equals_the_scipy_formula():
     # GO written out with scipy's Gaussian-derivative filters (reflected borders) and numpy, on random
     # DRRs, a random mask reaching the image border, and a moving-gradient threshold that removes some pixels

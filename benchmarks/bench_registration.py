@@ -110,6 +110,27 @@ or erred over 2 deg in either run, three got better and four worse. The new fail
 51 ml: 7.56 mm / 13.7 deg, flagged reliable) is a false optimum of GO, not of the search: its GO at
 the found pose beats the true pose at every level with the solved geometry (2x: 0.2508 vs 0.2085) and
 at 4x and 2x with the true geometry too (0.247 vs 0.243); seed 1 ends near it (10.4 mm / 15.0 deg).
+
+At that pose 5% of fragment 22's samples lie inside fragment 21 (0.7% at the truth), and 3% more than
+a 2 mm voxel deep (0.3% at the truth). Fragments do not pass through each other, so a body solved on
+its own now pays 5 x the share of its samples deep inside the others beyond 0.5% (`Obstacles`: the
+others' 2 mm samples on a 2 mm grid, closed, then eroded by a voxel so that contact surfaces and label
+borders do not count; 2000 of the body's samples per candidate, a compiled loop). A first version
+without the erosion and with a 2% tolerance broke true poses instead: at the truth, case_005's
+fragment 12 has 4-6% of its samples within a voxel of its neighbours, and it ended 5 mm / 6.7 deg
+off. The table above is the final version:
+
+| version (40 cases, idle) | mean mm / deg | median mm / deg | >= 50 ml mm / deg | success | wall s |
+|---|---|---|---|---|---|
+| faster kernel, no overlap term | 0.83 / 0.82 | 0.47 / 0.44 | 0.67 / 0.64 | 97% | 8.32 +- 0.81 |
+| + overlap term (numpy lookups, every level's samples as obstacles) | 0.70 / 0.75 | 0.48 / 0.40 | 0.55 / 0.41 | 99% | 10.23 +- 1.55 |
+| + the lookups compiled, obstacles from 2 mm samples | 0.69 / 0.77 | 0.49 / 0.41 | 0.56 / 0.43 | 99% | 8.15 +- 0.67 |
+
+case_034 fragment 22 goes from 7.56 mm / 13.7 deg to 1.26 / 1.28. The one failure left is case_037's
+15 ml fragment 23 (10.1 mm / 11.6 deg), flagged unreliable. Rotation is still 0.77 deg against the
+goal of 0.3: fragments of 50 ml and more reach 0.43 deg, smaller ones 1.33 deg, and in both views the
+rotation error lies mostly out of the image plane (0.69 deg against 0.23-0.29 in plane): AP and inlet
+differ by a tilt about the left-right axis, so a turn about that axis is out of plane in both.
 ## Session 5: both cores, and what did not pay
 
 The cases are rebuilt from the leave-one-out study's case folders (same simulator, subject, category
