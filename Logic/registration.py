@@ -573,11 +573,12 @@ def solve_rigid(views: list[FixedView], bodies: list[Body], initial: np.ndarray,
         return (np.maximum(np.linalg.norm(moved, axis=-1) / bound[0] - 1, 0) +
                 np.maximum(np.degrees(np.arccos(cosine)) / bound[1] - 1, 0)).sum(axis=1)
 
+    probes = bodies[0].points[::max(1, len(bodies[0].points) // 2000)]  # enough to measure a share
+
     def overlap(poses):
         if obstacles is None:
             return 0.0
-        points = bodies[0].points[::max(1, len(bodies[0].points) // 2000)]
-        inside = obstacles.fraction(points, poses[:, 0])
+        inside = obstacles.fraction(probes, poses[:, 0])
         return settings.overlap_weight * np.maximum(inside - settings.overlap_tolerance, 0.0)
 
     projections = [v.projection() for v in views]
@@ -717,16 +718,15 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
                 continue
             with timer.stage(f"each body, {level.downsample}x"):
                 for index in sorted(range(len(moving)), key=lambda i: -bodies[i].weights.sum()):
-                    others = still + [_moved(bodies[i], poses[i]) for i in range(len(moving)) if i != index]
+                    current = dict(zip(moving, poses))
+                    others = _others(sample, reference, moving, current, moving[index], level.sample_mm)
                     fixed = _seen([prepare_view(image, geometries[k], level, settings, [bodies[index]],
                                                 poses[index][None], others) for k, (image, _) in enumerate(views)])
                     if not fixed:  # outside every detector: left where it was, flagged below
                         continue
                     # the others as obstacles, from samples no finer than the obstacles' 2 mm grid
-                    coarse = max(level.sample_mm, 2.0)
-                    obstacles = Obstacles.of([sample(reference, coarse)] + [
-                        _moved(sample([moving[i]], coarse, moving[i]), poses[i]) for i in range(len(moving))
-                        if i != index]) if settings.overlap_weight else None
+                    obstacles = Obstacles.of(_others(sample, reference, moving, current, moving[index],
+                                                     max(level.sample_mm, 2.0))) if settings.overlap_weight else None
                     pose, after, before = solve_rigid(fixed, [bodies[index]], poses[index][None], level, settings,
                                                       level.sigma_mm, level.sigma_deg, seed + index, bound, obstacles)
                     poses[index] = pose[0]
@@ -760,14 +760,20 @@ def _moved(body: Body, pose: np.ndarray) -> Body:
                 apply_transform(pose, body.centroid)[0], body.spacing_mm)
 
 
+def _others(sample: Sampler, reference, moving, poses: dict, label: int, spacing_mm: float) -> list[Body]:
+    """Every body but moving fragment ``label`` where it stands, sampled at ``spacing_mm``: the reference
+    bones at their CT pose, the other moving fragments moved by ``poses`` {label: 4x4}."""
+    return [sample(reference, spacing_mm)] + [_moved(sample([v], spacing_mm, v), poses[v]) for v in moving
+                                              if v != label]
+
+
 def _judge_fragments(result: RegistrationResult, sample: Sampler, views, moving, reference, settings) -> None:
     """Per moving fragment: its own GO (mask around its footprint, the others as background) at its
     start and final pose over all views; reliable when final >= ``reliable_go`` and >= start."""
     level = settings.levels[-1]
     bodies = {v: sample([v], level.sample_mm, v) for v in moving}
     for label in moving:
-        still = [sample(reference, level.sample_mm)] + [
-            _moved(bodies[v], result.poses[v]) for v in moving if v != label]
+        still = _others(sample, reference, moving, result.poses, label, level.sample_mm)
         candidates = np.stack([np.eye(4), result.poses[label]])[:, None]
         fixed = _seen([prepare_view(image, result.geometries[k], level, settings, [bodies[label]],
                                     result.poses[label][None], still) for k, (image, _) in enumerate(views)])

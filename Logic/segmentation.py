@@ -420,8 +420,6 @@ def continuous_max_flow(graph: BandGraph, costs: np.ndarray, alpha: np.ndarray, 
                                      costs, alpha, count, shift, np.float32(graph.step), np.float32(cc),
                                      ps, p, u, q, div, np.empty_like(costs), np.empty_like(costs))
         iteration += steps
-        if steps < check_every:
-            break
         if error < best * 0.99:
             best, stalled = error, 0
         else:
