@@ -32,8 +32,8 @@ def _arrays(reference, test, spacing):
         if not (isinstance(reference, sitk.Image) and isinstance(test, sitk.Image)):
             raise InputError("metrics: give both label maps as images, or both as arrays with spacing")
         check_same_grid(test, reference, "segmentation", "reference")
-        return (sitk.GetArrayViewFromImage(reference), sitk.GetArrayViewFromImage(test),
-                tuple(reference.GetSpacing()))
+        # copies: a view would dangle once the caller's rebinding drops the last reference to an image
+        return sitk.GetArrayFromImage(reference), sitk.GetArrayFromImage(test), tuple(reference.GetSpacing())
     reference, test = np.asarray(reference), np.asarray(test)
     if reference.shape != test.shape:
         raise InputError(f"metrics: label maps differ in shape {reference.shape} vs {test.shape}")

@@ -35,6 +35,17 @@ fragment - solved by Yuan et al.'s continuous max-flow (primal-dual augmented La
   are dimensionless and carry ``data_weight`` (16) per mm: ``alpha = gamma * g / data_weight`` mm, the
   scale at which gamma = 3 removes specks and fills pits without eroding a 2 mm plate of bone.
 
+**Bones first.** The geodesic's window has to differ with the pair of labels that meet: where two
+bones press together (a sacroiliac joint, the symphysis) the dense ridge is the only sign of the
+border, while a contact between two fragments of one bone shows bare trabecular bone and a dense ridge
+there would trap a front. So when the seeds name fragments of more than one bone (PENGWIN labels: 1-10,
+11-20, 21-30 are one bone each) and some bone is broken, the bones are separated first, each seeded
+with all its fragments' seeds, under the wide window (a click on dense cortex starts its front from the
+bone around it, ``bone_seed_release_mm``) and with a competition term that keeps the nearer bone
+preferred where D2 has saturated (``bone_competition``); then each broken bone's fragments inside
+that bone alone, under the window that stops at the trabecular mean (``bones_first``,
+:func:`cmf_segment_array`).
+
 It is solved coarse to fine, on narrow bands, in physical units (spacing, origin and direction of the
 CT honoured): on a grid of about 2 mm wherever labels compete (a fragment wherever its front arrives, or
 within ``contest_margin_mm`` of the nearest fragment's T if set; background next to the pointwise bone
@@ -72,7 +83,7 @@ from scipy import ndimage
 
 from . import io
 from .errors import InputError
-from .geometry import physical_to_continuous_index
+from .geometry import bounding_box, physical_to_continuous_index
 from .timing import StageTimer
 
 log = logging.getLogger(__name__)
@@ -540,16 +551,6 @@ def _face_neighbours(mask: np.ndarray) -> np.ndarray:
     return ndimage.binary_dilation(mask, ndimage.generate_binary_structure(3, 1))
 
 
-def _bounding_box(mask: np.ndarray, pad) -> tuple | None:
-    index = np.argwhere(mask)
-    if len(index) == 0:
-        return None
-    pad = np.broadcast_to(np.asarray(pad, int), (3,))
-    lower = np.maximum(index.min(0) - pad, 0)
-    upper = np.minimum(index.max(0) + pad + 1, mask.shape)
-    return tuple(slice(int(a), int(b)) for a, b in zip(lower, upper))
-
-
 # --- post-processing ----------------------------------------------------------------------------
 
 def keep_seeded_components(labels: np.ndarray, seeds_kji: dict) -> np.ndarray:
@@ -559,7 +560,7 @@ def keep_seeded_components(labels: np.ndarray, seeds_kji: dict) -> np.ndarray:
     for _ in range(3):  # an orphan can touch another orphan; three passes settle every real case
         changed = False
         for label, voxels in seeds_kji.items():
-            box = _bounding_box(labels == label, 1)
+            box = bounding_box(labels == label, 1)
             if box is None:
                 continue
             pieces, count = ndimage.label(labels[box] == label, faces)
@@ -586,7 +587,7 @@ def fill_cavities(labels: np.ndarray, values, spacing=None, closing_mm: float = 
     for label in values:
         radius = [0, 0, 0] if not closing_mm else \
             [max(1, int(round(closing_mm / h))) for h in np.asarray(spacing, float)[::-1]]
-        box = _bounding_box(labels == label, np.array(radius) + 1)
+        box = bounding_box(labels == label, np.array(radius) + 1)
         if box is None:
             continue
         region = labels[box]
@@ -614,6 +615,9 @@ class CMFParameters:
     distance_gradient_scale: float = 15.0  # s_w, HU/mm: the geodesic's local cost exp(|grad I_w| / s_w)
     distance_scale_mm: float = 20.0    # L in D2 = 1 - exp(-T / L)
     distance_window_sd: float = 2.0    # I_w clipped at trabecular mean + this many trabecular SD
+    bones_first: bool = True           # separate the bones (PENGWIN decades) first, then each bone's fragments
+    bone_seed_release_mm: float = 3.0  # bones stage: a seed above the window starts from the bone within this
+    bone_competition: float = 0.5      # bones stage: a bone pays this x (1 - exp(-(T_n - T_min) / L))
     contest_margin_mm: float = np.inf  # a fragment competes where its T is within this of the nearest's
     max_edge: float = 8.0              # cap of the geodesic's exponent (local cost <= e^8)
     partial_volume_occupancy: float | None = 0.5  # bone fraction a surface voxel needs (None: off)
@@ -666,7 +670,7 @@ def _block_repeat(array: np.ndarray, factors, shape) -> np.ndarray:
 
 
 def seed_distances(ct: np.ndarray, spacing, seeds_kji: dict, probability: np.ndarray, model: IntensityModel,
-                   params: CMFParameters, stop: float = np.inf) -> np.ndarray:
+                   params: CMFParameters, stop: float = np.inf, release_mm: float | None = None) -> np.ndarray:
     """Geodesic arrival times T_n (mm-equivalent) from each label's seeds, [label, z, y, x].
 
     The front moves within the bone-like voxels (``probability`` >= 0.1, one-voxel holes closed) with
@@ -679,8 +683,16 @@ def seed_distances(ct: np.ndarray, spacing, seeds_kji: dict, probability: np.nda
     low = model.soft_tissue[1]
     high = model.trabecular[1] + params.distance_window_sd * model.trabecular[2]
     seed_hu = np.concatenate([ct[tuple(v.T)] for v in seeds_kji.values()])
-    if np.any(seed_hu > high):  # a seed on the dense ridge could not leave it: the plain window
-        high = model.trabecular[1]
+    starts = dict(seeds_kji)
+    if np.any(seed_hu > high) and release_mm is None:
+        high = model.trabecular[1]  # a seed on the dense ridge could not leave it: the plain window
+    elif np.any(seed_hu > high):  # ... or it starts from the bone under the window's top around it
+        for label, voxels in seeds_kji.items():
+            dense = voxels[ct[tuple(voxels.T)] > high]
+            if len(dense):
+                ball = _ball_around(dense, release_mm, spacing, ct.shape)
+                ball = ball[(ct[tuple(ball.T)] <= high) & (probability[tuple(ball.T)] >= 0.1)]
+                starts[label] = np.unique(np.concatenate([voxels, ball]), axis=0)
     windowed = np.clip(ct, low, high)
     gradient = gradient_magnitude(windowed, spacing, max(params.gradient_sigma_mm, 0.5 * max(spacing)))
     domain = ndimage.binary_closing(probability >= 0.1, np.ones((3, 3, 3), bool), border_value=0)
@@ -689,12 +701,22 @@ def seed_distances(ct: np.ndarray, spacing, seeds_kji: dict, probability: np.nda
         domain[tuple(voxels.T)] = True
     exponent = np.minimum(gradient / np.float32(params.distance_gradient_scale), np.float32(params.max_edge))
     speed = np.where(domain, np.exp(-exponent), 0).astype(np.float32)
-    return np.stack([geodesic_distance(speed, spacing, voxels, stop) for voxels in seeds_kji.values()])
+    return np.stack([geodesic_distance(speed, spacing, voxels, stop) for voxels in starts.values()])
 
 
-def seed_costs(arrival: np.ndarray, params: CMFParameters) -> np.ndarray:
-    """beta * D2n = beta * (1 - exp(-T_n / L)): ~0 near the seeds, beta far from them or unreachable."""
-    return (params.beta * (1.0 - np.exp(-arrival / np.float32(params.distance_scale_mm)))).astype(np.float32)
+def seed_costs(arrival: np.ndarray, params: CMFParameters, competition: float = 0.0) -> np.ndarray:
+    """beta * D2n = beta * (1 - exp(-T_n / L)): ~0 near the seeds, beta far from them or unreachable.
+
+    With ``competition`` w > 0, each label also pays w * (1 - exp(-(T_n - T_min) / L)) for arriving
+    later than the nearest label: far from every seed D2 saturates for all labels, and the regulariser
+    alone would then choose, shrinking a label whose bone is large around its seeds to a ball."""
+    scale = np.float32(params.distance_scale_mm)
+    costs = params.beta * (1.0 - np.exp(-arrival / scale))
+    if competition > 0:
+        with np.errstate(invalid="ignore"):
+            gap = np.where(np.isfinite(arrival), arrival - np.min(arrival, axis=0), np.inf)
+        costs += competition * (1.0 - np.exp(-gap / scale))
+    return costs.astype(np.float32)
 
 
 def solve_band(free: np.ndarray, fixed: np.ndarray, candidates, costs, g: np.ndarray, spacing,
@@ -726,7 +748,53 @@ def solve_band(free: np.ndarray, fixed: np.ndarray, candidates, costs, g: np.nda
 
 def cmf_segment_array(ct: np.ndarray, spacing, seeds_kji: dict, model: IntensityModel,
                       params: CMFParameters = CMFParameters(), timer: StageTimer | None = None) -> tuple:
-    """Label array of ``ct`` ([z, y, x] HU, spacing (x, y, z) mm) from seed voxels ``{label: (k, 3)}``.
+    """Label array of ``ct`` ([z, y, x] HU, spacing (x, y, z) mm) from seed voxels ``{label: (k, 3)}``:
+    ``(labels uint8, info)``.
+
+    With ``bones_first`` (and fragments of more than one bone, one of them broken) in two stages, as the
+    geodesic's window must differ between them: first the bones, each seeded with all its fragments'
+    seeds (PENGWIN labels: 1-10, 11-20, 21-30 are one bone each), under the wide window, so that the
+    dense ridge where two bones press together (a sacroiliac joint, the symphysis) is a barrier, a seed
+    on dense cortex starting its front from the bone within ``bone_seed_release_mm``; then each broken
+    bone's fragments inside that bone alone (the CT outside it set to soft tissue), under the window that
+    stops at the trabecular mean (``distance_window_sd`` = 0), where a contact between fragments of one
+    bone must not trap a front. Otherwise all labels at once (:func:`cmf_solve`)."""
+    timer = timer or StageTimer()
+    bones = {}
+    for label in seeds_kji:
+        bones.setdefault((int(label) - 1) // 10 + 1, []).append(label)
+    if not params.bones_first or len(bones) < 2 or len(bones) == len(seeds_kji):
+        return cmf_solve(ct, spacing, seeds_kji, model, params, timer)
+    bone_seeds = {bone: np.concatenate([seeds_kji[label] for label in labels]) for bone, labels in bones.items()}
+    with timer.stage("bones"):
+        bone_map, info = cmf_solve(ct, spacing, bone_seeds, model, params, release_mm=params.bone_seed_release_mm,
+                                   competition=params.bone_competition)
+    info = {"bones_" + k: v for k, v in info.items()}
+    result = np.zeros(ct.shape, np.uint8)
+    tissue = np.float32(model.soft_tissue[1])
+    flat_window = dataclasses.replace(params, distance_window_sd=0.0)
+    for bone, labels in bones.items():
+        mask = bone_map == bone
+        if len(labels) == 1:
+            result[mask] = labels[0]
+            continue
+        seeded = mask.copy()  # the box holds the seeds too: one outside the bone then comes out empty
+        seeded[tuple(np.concatenate([seeds_kji[label] for label in labels]).T)] = True
+        box = bounding_box(seeded, 3)
+        start = np.array([b.start for b in box])
+        inside = mask[box]
+        fragments, fragment_info = cmf_solve(np.where(inside, ct[box], tissue), spacing,
+                                             {label: seeds_kji[label] - start for label in labels}, model,
+                                             flat_window, timer)
+        result[box][inside] = fragments[inside]
+        info.update({f"bone_{bone}_" + k: v for k, v in fragment_info.items()})
+    return result, info
+
+
+def cmf_solve(ct: np.ndarray, spacing, seeds_kji: dict, model: IntensityModel, params: CMFParameters,
+              timer: StageTimer | None = None, release_mm: float | None = None, competition: float = 0.0) -> tuple:
+    """One N-label CMF solve of all ``seeds_kji`` labels at once (``release_mm``: see
+    :func:`seed_distances`; ``competition``: see :func:`seed_costs`).
 
     Coarse to fine. On a grid of about ``coarse_mm`` the geodesic distances are computed and the
     N-label problem is solved wherever labels compete: every fragment whose T is within
@@ -758,16 +826,18 @@ def cmf_segment_array(ct: np.ndarray, spacing, seeds_kji: dict, model: Intensity
     with timer.stage("geodesic"):
         # at the coarse level for the competition over the whole bone; at the CT's resolution, where
         # thin gaps show, up to where D2 has saturated, for the costs
-        arrival = seed_distances(coarse_ct, coarse_spacing, coarse_seeds, coarse_probability, model, params)
+        arrival = seed_distances(coarse_ct, coarse_spacing, coarse_seeds, coarse_probability, model, params,
+                                 release_mm=release_mm)
         if two_levels and params.fine_geodesic:
             fine_costs = seed_costs(seed_distances(ct, spacing, seeds_kji, probability, model, params,
-                                                   stop=4.0 * params.distance_scale_mm), params)
+                                                   stop=4.0 * params.distance_scale_mm, release_mm=release_mm),
+                                    params, competition)
             distance_costs = np.stack([_block_mean(c, factors) for c in fine_costs])
         elif two_levels:
-            distance_costs = seed_costs(arrival, params)
+            distance_costs = seed_costs(arrival, params, competition)
             fine_costs = None  # the coarse costs, looked up per fine voxel
         else:
-            fine_costs = distance_costs = seed_costs(arrival, params)
+            fine_costs = distance_costs = seed_costs(arrival, params, competition)
     with timer.stage("coarse max-flow" if two_levels else "max-flow"):
         costs = np.concatenate([coarse_probability[None], distance_costs])
         _hard_seeds(costs, coarse_hard)

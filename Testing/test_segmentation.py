@@ -301,3 +301,26 @@ def test_geodesic_pays_for_climbing_a_contact_ridge_unless_the_seed_is_on_it():
     plain, contact = arrival(left, 0.0), arrival(left, 2.0)
     assert plain < 40 and contact > 3 * plain  # the ridge is invisible to the plain window only
     assert arrival(on_ridge, 2.0) == pytest.approx(arrival(on_ridge, 0.0))  # a seed on the ridge: fallback
+
+
+def test_a_seed_on_dense_cortex_starts_its_front_from_the_bone_around_it():
+    """Under the wide window a click on dense cortex would have to climb down into the trabecular bone;
+    with ``release_mm`` its front starts from the bone under the window's top within that radius, so the
+    far side of its own block is reached as cheaply as from a trabecular click, while the ridge beyond
+    stays dear."""
+    ct, _, _ = _ridge_block()
+    ct[4:6, 4:16, 4:19] = 1300.0  # a cortical plate on the left block, where the click lands
+    model = seg.load_intensity_model()
+    probability = seg.bone_probability(ct, model)
+    params = seg.CMFParameters(distance_window_sd=2.0)
+    on_cortex, trabecular = {1: np.array([[4, 10, 10]])}, {1: np.array([[8, 10, 10]])}
+    near, far = (10, 10, 16), (10, 10, 32)
+
+    def arrival(seeds, release_mm=None):
+        return seg.seed_distances(ct, (1.0, 1.0, 1.0), seeds, probability, model, params,
+                                  release_mm=release_mm)[0]
+
+    released, reference = arrival(on_cortex, 3.0), arrival(trabecular, 3.0)
+    assert released[near] < 1.5 * reference[near]
+    assert released[far] > 3.0 * released[near]  # the dense ridge is still a barrier
+    assert arrival(on_cortex)[far] < 0.5 * released[far]  # without release the window falls back to flat
