@@ -678,7 +678,9 @@ def seed_distances(ct: np.ndarray, spacing, seeds_kji: dict, probability: np.nda
     ``distance_window_sd`` SD] HU of the intensity model: transitions between soft tissue and bone
     (gaps, fracture lines) and onto the dense ridge of a contact are dear, the cortex / trabecular
     transition inside a bone costs little. If a seed lies above that window (a click on dense cortex,
-    which its front could not leave cheaply), the window stops at the trabecular mean instead. ``inf``
+    which its front could not leave cheaply), the window stops at the trabecular mean instead - or, with
+    ``release_mm``, the window stays and that seed's front also starts from the bone-like voxels under the
+    window's top within ``release_mm`` of it. ``inf``
     where the front does not reach (or beyond ``stop``)."""
     low = model.soft_tissue[1]
     high = model.trabecular[1] + params.distance_window_sd * model.trabecular[2]
@@ -766,9 +768,9 @@ def cmf_segment_array(ct: np.ndarray, spacing, seeds_kji: dict, model: Intensity
     if not params.bones_first or len(bones) < 2 or len(bones) == len(seeds_kji):
         return cmf_solve(ct, spacing, seeds_kji, model, params, timer)
     bone_seeds = {bone: np.concatenate([seeds_kji[label] for label in labels]) for bone, labels in bones.items()}
-    with timer.stage("bones"):
-        bone_map, info = cmf_solve(ct, spacing, bone_seeds, model, params, release_mm=params.bone_seed_release_mm,
-                                   competition=params.bone_competition)
+    # the stages' seconds add up over the bones and the fragments solves
+    bone_map, info = cmf_solve(ct, spacing, bone_seeds, model, params, timer, params.bone_seed_release_mm,
+                               params.bone_competition)
     info = {"bones_" + k: v for k, v in info.items()}
     result = np.zeros(ct.shape, np.uint8)
     tissue = np.float32(model.soft_tissue[1])
