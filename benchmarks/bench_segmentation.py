@@ -45,6 +45,188 @@ REPO = Path(__file__).resolve().parents[1]
 REAL_CT_DIR = REPO.parent / "shared" / "data" / "pelvic-fracture-ct"
 
 
+# Hand-written notes of past runs, newest first; the report carries them below its table.
+NOTES = """
+## 2026-12-15, session 7: bones first, then each bone's fragments
+
+The session-6 finding was that the geodesic's window must depend on the pair of labels that meet: the
+dense ridge where two bones press together has to be a barrier, a contact inside one bone must not be.
+`cmf_segment_array` now solves in two stages when the seeds name fragments of more than one bone and
+one bone is broken: (1) the bones (each seeded with all its fragments' seeds; PENGWIN decades) under
+the wide window, a click on dense cortex starting its front from the bone within 3 mm, plus a competition
+term `0.5 * (1 - exp(-(T_n - T_min) / L))` so the nearer bone stays preferred where D2 has saturated;
+(2) each broken bone's fragments inside that bone alone (the CT outside set to soft tissue) under the flat
+window (top at the trabecular mean). Option `bones_first=False` gives the one-stage solve of before.
+
+40 simulated cases of the registration bench (`bench_registration.py`'s cases: unilateral-2 and -3, the
+simulator's seeds), `segment(ct, seeds)` with default options and `metrics.dice` per fragment, one case at a
+time on an idle machine, 2 cores:
+
+| variant | Dice mean over fragments | success (every fragment > 0.70) | wall s per case |
+|---|---|---|---|
+| one stage (session 6 default) | 0.916 | 85% | 11.3 |
+| competition term 0.5 on all labels, one stage | 0.900 | 72% | 16.1 |
+| bones first, no competition | 0.931 | 85% | 13.7 |
+| **bones first + competition between bones (new default)** | **0.930** | **87.5%** (35 / 40) | **12.1** |
+| goal | >= 0.95 | >= 99% | <= 20 |
+
+The default re-run with Hausdorff distances (same labels, Dice identical per fragment; idle machine): Dice
+0.930 +- 0.094 (median 0.959), Hausdorff 15.5 +- 19.3 mm (median 7.5), HD95 5.4 +- 13.2 mm (median 1.0),
+wall 11.0 +- 1.8 s per case. Study CMF: Hausdorff 2.7 +- 1.7 mm; goal <= 2.0 mm: not met (the failing
+fragments' misassigned regions give Hausdorff distances of 40-90 mm).
+
+- Fixed: cases 019 (sacrum 0.00 -> 0.89), 023 (fragment 13 0.00 -> 0.92), 002 (fragment 12 0.00 -> 0.69,
+  still short of 0.70), 031, 005, 006 (sacrum 0.88-0.93 -> 0.97-0.98). No sacrum is lost in the 40 cases.
+- Broken: case 013 (fragments 21 / 22 0.96 -> 0.60 / 0.47) and 036 (22: 0.63 -> 0.32): the flat window
+  inside the bone, where the old rule had kept the wide one.
+- Failing now: 001, 002, 013, 036, 039 - every one two fragments of one innominate pressed together
+  (contacts of 160-600 voxels within 1.5 mm). Within a bone the image has no cue at such a contact:
+  the geodesic Voronoi partition is 22-49% wrong there whatever the local cost (tried: the current one,
+  a 2 mm gradient, a cost from P(bone), a gradient excess over the texture level), so a competition term
+  pulls toward a wrong partition (the second row) and without it the regulariser chooses. What would
+  help: more clicks along a large contact (the simulated user puts one seed per contact patch), or a
+  shape cue (fracture surfaces are smooth, the cortex shell is cut where the fragment ends).
+- The competition term applies between bones only, where the geodesic is a reliable cue (bone-level
+  Voronoi 0-19% wrong under the wide window; 56% for case 019 under the flat one).
+
+Real CTs (`../shared/data/pelvic-fracture-ct`, the simulator's seed protocol), CMF:
+
+| case | one stage (session 6) | bones first, no competition | bones first + competition (default) | wall s |
+|---|---|---|---|---|
+| 001 | 1: 0.621, 11: 0.936, 12: 0.297, 21: 0.914 | 1: 0.000, 11: 0.924, 12: 0.879, 21: 0.770 | 1: 0.726, 11: 0.793, 12: 0.239, 21: 0.884 | 28.1 |
+| 002 | 1: 0.898, 11: 0.969, 12: 0.957, 13: 0.967, 21: 0.974 | 1: 0.898, 11: 0.966, 12: 0.948, 13: 0.963, 21: 0.974 | 1: 0.903, 11: 0.965, 12: 0.947, 13: 0.961, 21: 0.972 | 25.4 |
+
+Real 001 stays the hard case: without the competition term its sacrum is lost in the bones stage (the
+shrinking bias: a seed ball is a cheaper cut than the sacroiliac joints); with it the sacrum improves but
+its left innominate's fragments 11 / 12 split worse. Mean Dice per fragment over both CTs 0.816 -> 0.819.
+The 30-case table at the top (with Hausdorff distances) was not re-run this session.
+
+Also fixed: `metrics.evaluate(truth, segment(...).labels)` read freed memory (the array views outlived
+the last reference to the image, so a temporary result scored Dice 0); it now copies the arrays.
+
+## 2026-12-15, session 6: the max-flow iterations compiled
+
+Profile of one simulated case (case_001 unilateral-3 of the registration bench, idle machine): 12.2 of 20.5 s
+in `continuous_max_flow`, 7.1 s of it in five scipy sparse products per iteration, the rest in numpy passes.
+The iterations are now one numba loop over label-nodes, edges and voxels, parallel over the cores; the band
+graph holds edge and adjacency arrays instead of sparse matrices. The labels are the same (u within 6e-7 on
+a random band; Dice identical to four decimals on every case below).
+
+| cases (idle machine, 2 cores) | before: wall s (CPU s) | after: wall s (CPU s) | max-flow before / after s |
+|---|---|---|---|
+| 7 simulated cases of the registration bench (0, 2, 3, 5-8) | 17.5 +- 2.2 (18.3) | 11.4 +- 1.4 (16.8) | 13.9 / 8.1 |
+| real 001 (the seeds of the table above) | 71.2 (42.5), a loaded machine | 29.9 (41.0) | |
+| real 002 | 58.9 (36.6), a loaded machine | 23.7 (33.8) | |
+
+An eighth simulated case (004) ran beside another job and is left out. The 30-case table at the top was not
+re-run: the labels do not change, only the time (goal <= 20 s per case: simulated cases now 11.4 s).
+
+Measured and not adopted (session 6): when a seed lies on dense cortex above the geodesic's window, the window
+narrows to the trabecular mean for every label (so the dense ridge of a contact stops being a barrier). A
+variant kept the wide window and let such a seed's front start from the bone-like voxels within 3 mm inside
+the window. On the 40 cases of the registration bench (ground-truth seeds of the simulator, idle machine):
+
+| dense seeds | Dice mean over fragments | success (every fragment > 0.70) | wall s |
+|---|---|---|---|
+| narrow the window (unchanged) | 0.916 | 85% | 11.3 |
+| released within 3 mm, wide window | 0.908 | 80% | 11.8 |
+
+The sacrum gains where it had leaked (case 019: 0.00 -> 0.98, 031: 0.88 -> 0.98, 005: 0.91 -> 0.98) and
+cases 019 and 036 succeed, but fragments of one innominate lose to each other (024: 0.89 / 0.90 -> 0.52 /
+0.49; 030: fragment 12 0.95 -> 0.00; 001 loses fragment 23). The two uses of the window pull apart: the
+sacroiliac joint needs its dense ridge seen, fractures inside an innominate need it flat. A window per
+pair of labels (wide between bones, narrow within a bone) would follow from this. Its simplest form was
+tried: the wide window (with the 3 mm release) for the sacrum's front only, the old rule for the
+innominates' fragments. Worse: Dice 0.859, success 65%, the sacrum 0.949 -> 0.754 on average, lost wholly
+in 9 of the 40 cases (its slower front then loses the sacrum to the innominates' fronts, which cross
+the flat ridge). The windows have to match where two fronts meet, so it is the arrival times that would
+need a per-pair barrier, not the fronts' speeds.
+
+
+## 2026-12-15: real CTs with the simulator's seed protocol
+
+Command: `python3 benchmarks/bench_segmentation.py --real-only --methods cmf,region-grow` (2 cores, beside the
+leave-one-out study: load 3.6-4.1, so wall seconds are pessimistic). The real CTs' seeds now come from
+`fracture.place_seeds` as the simulated cases' do (a random voxel at least 4 mm deep, 2-3 spread seeds in a
+large fragment of a fractured bone, plus a seed near each contact with a touching fragment) instead of the
+deepest voxel first. The simulated cases were not re-run (the leave-one-out study in `results/study/`
+measures CMF on them with the same protocol).
+
+| case | method | wall s | CPU s | success | Dice per fragment | HD95 per fragment (mm) |
+|---|---|---|---|---|---|---|
+| real 001 | cmf | 71.2 | 42.5 | no | 1: 0.621, 11: 0.936, 12: 0.297, 21: 0.914 | 1: 25.1, 11: 3.4, 12: 70.1, 21: 5.0 |
+| real 001 | region-grow | 11.8 | 7.7 | no | 1: 0.000, 11: 0.000, 12: 0.000, 21: 0.000 | 1: inf, 11: inf, 12: inf, 21: inf (error: label 1 came out empty (its seeds lie in no bone-like region); nothing written) |
+| real 001 | cmf, masked-CT options | 82.5 | 51.2 | no | 1: 0.611, 11: 0.990, 12: 0.302, 21: 0.955 | 1: 26.6, 11: 0.9, 12: 69.9, 21: 4.6 |
+| real 002 | cmf | 58.9 | 36.6 | yes | 1: 0.898, 11: 0.969, 12: 0.957, 13: 0.967, 21: 0.974 | 1: 3.6, 11: 0.7, 12: 0.8, 13: 1.8, 21: 0.7 |
+| real 002 | region-grow | 16.6 | 8.9 | no | 1: 0.000, 11: 0.000, 12: 0.000, 13: 0.000, 21: 0.000 | 1: inf, 11: inf, 12: inf, 13: inf, 21: inf (error: label 1 came out empty (its seeds lie in no bone-like region); nothing written) |
+| real 002 | cmf, masked-CT options | 90.1 | 55.1 | yes | 1: 0.899, 11: 0.991, 12: 0.987, 13: 0.978, 21: 0.995 | 1: 4.4, 11: 0.7, 12: 0.7, 13: 1.8, 21: 0.7 |
+
+CMF Dice per fragment over both CTs: mean 0.837, min 0.297 (0.886 / 0.652 with the previous seeds); with
+the masked-CT options 0.857 / 0.302. Case 002 improved (fragment 13 0.886 -> 0.967, sacrum 0.852 -> 0.898);
+case 001's fragment 12 fell from 0.876 to 0.297: CMF is sensitive to where the seeds land. The
+region-grow baseline fails outright with these seeds: its sacrum label comes out empty on both CTs
+(the segmentation's own error, so every fragment scores 0; not diagnosed further - with the
+deepest-voxel seeds it reached 0.743 / 0.484).
+
+
+## Sessions 2-4: diagnosis of the first 30-case run (CMF Dice 0.897, success 70%)
+
+### What the failures are (diagnosis)
+
+Every failure is a whole region of one fragment given to a touching neighbour (Hausdorff 40-140 mm),
+never a boundary off by a voxel. Measured on the failing cases of the previous run (004, 012, 024):
+
+1. **The fragments touch where the image shows no gap.** The simulator pastes each moved fragment with a
+   soft edge, so where two fragments come within ~1 mm the one-voxel "background" line between them in
+   the truth has bone HU (465-1030 HU in case 024). Case 024: fragments 11 and 12 share only 7 voxels
+   within 1.5 mm, yet 80 k voxels of 11 went to 12. The sacro-iliac joint and the symphysis behave alike.
+2. **The gradient-weighted geodesic cannot see such a contact.** With I_w clipped at the trabecular mean
+   the contact ridge is flat: 12's arrival time rises only 34 -> 44 mm crossing into 11, while 11's own
+   seeds are ~127 mm away. The geodesic Voronoi partition (nearest seed by T) was already wrong on the
+   coarse grid and equally wrong at full resolution (case 024: 77 k voxels of 11 nearer 12's seeds;
+   case 004: 23 k of 11 and 32 k of 12 swapped), so a finer geodesic does not help (tried:
+   geodesic stage 1.2 -> 9-11 s, Dice unchanged to 0.02 on 004, 012, 024).
+3. **The solver kept the Voronoi partition**, for two reasons: (a) a fragment only competed where its T
+   was within 50 mm of the nearest fragment's, so in the far part of its own bone (T_11 - T_12 = 59 mm
+   in case 024) the rightful fragment was no candidate at all; (b) where it is a candidate the energy
+   hardly prefers the truth: with D2 saturating at L = 20 mm both fragments cost ~beta far from the
+   seeds, and g in [1, 2] makes a cut on an edge only half the price of one through bone. Case 004 on a
+   4 mm grid, solved to convergence from the truth and from the Voronoi start: final energies 8.3441e6
+   and 8.3431e6 - the wrong partition is as good as the truth under Eq. (1) with these terms.
+4. Shorter L (6-12 mm) lets the regulariser place the cut (fixed 012 and 024) but brings the min-cut
+   shrinking bias: the cheapest cut is a small ball round a single seed, and whole sacra were lost
+   (cases 010, 014: Dice 0.000). Not adopted.
+
+### What changed
+
+- Every fragment competes wherever its front arrives (`contest_margin_mm` now unlimited; it was 50 mm).
+- The geodesic's window reaches the contact ridge: I_w clipped to [soft-tissue mean, trabecular mean +
+  2 SD] (`distance_window_sd` = 2), so climbing onto the dense line where fragments press together
+  costs like crossing a gap. Measured on the coarse geodesic Voronoi, worst wrong fraction per case
+  (cases 004, 012, 024, 000, 010, 014, 017, 019): 0.47, 0.40, 0.47, 0.29, 0.41, 0.63, 0.45, 0.28 before,
+  0.19, 0.13, 0.08, 0.007, 0.07, 0.37, 0.16, 0.21 after. If a seed lies above the window's top (a click
+  on dense cortex) the window falls back to the trabecular mean, as its own front could not leave it
+  (the unit phantom lost its fragment 12 entirely without this rule).
+- Net effect on the 30 cases: 4 cases fixed (012, 014, 024, 025), 4 broken (003, 007, 022, 029):
+  a fragment whose seed is 4 mm deep in a thin or dense part of bone now pays to leave the cortex /
+  trabecular step the window no longer flattens, and loses to its neighbour (case 003: fragment 22's
+  Voronoi error 0.16 -> 0.91; in 003 and 007 fragment 22 comes out with Dice 0.000). Mean Dice
+  +0.008, mean Hausdorff -4.9 mm, median per-category Hausdorff 17 -> 4 mm (unilateral-2), success
+  unchanged, CPU time up (the coarse level now solves every fragment over the whole bone).
+
+### What remains
+
+- The model itself (Eq. 1 with this D1, D2 and g) does not separate fragments that touch without an
+  image gap: fixing it needs a cue the geodesic distance lacks (e.g. a boundary term that sees necks,
+  or more seeds at the contact, which the study recommends for connected fragments but the simulated
+  clicks do not do), or seed-local windows that keep the contact ridge dear without trapping a seed
+  near cortex.
+- Time: 21 CPU s per case; the fine max-flow band (0.8 M voxels, 1.6 M label nodes) and the now global
+  coarse level dominate.
+- Region-grow baseline unchanged (0.68 Dice vs the study's 0.90): its graph cut uses one seed per
+  fragment (Fornaro et al.), and its bone mask leaks at the same contacts.
+"""
+
 def case_folder() -> Path:
     return cache_dir() / "segmentation-bench-v2"
 
@@ -264,7 +446,7 @@ def main(argv=None) -> int:
              f"process's). Command: `python3 benchmarks/bench_segmentation.py "
              f"{' '.join(argv if argv is not None else sys.argv[1:])}`; "
              f"total {time.perf_counter() - started:.0f} s wall, {time.process_time() - cpu_started:.0f} s CPU.", "",
-             table(records, methods), "", "## Per case", "",
+             table(records, methods), "", NOTES, "## Per case", "",
              "| case | method | wall s | CPU s | success | Dice per fragment | HD95 per fragment (mm) |",
              "|---|---|---|---|---|---|---|"]
     for r in records:
