@@ -1044,8 +1044,9 @@ def region_grow_array(ct: np.ndarray, spacing, seeds_kji: dict, model: Intensity
         if shared:
             contested = np.isin(pieces, shared)
             competing = set().union(*(owners[piece] for piece in shared))
-            cut, info = _graph_cut(ct, contested, {k: v for k, v in seeds_kji.items() if k in competing},
-                                   trabecular_hu, float(np.median(around)), spacing, params)
+            # each label's first seed in the bone (a click in fatty marrow or soft tissue starts nothing)
+            in_bone = {k: v[bone[tuple(v.T)]] for k, v in seeds_kji.items() if k in competing}
+            cut, info = _graph_cut(ct, contested, in_bone, trabecular_hu, float(np.median(around)), spacing, params)
             cut = np.array([index[k] for k in [0] + [k for k in seeds_kji if k in competing]], np.uint8)[cut]
             fragments[contested] = cut[contested]
     with timer.stage("labels"):

@@ -324,3 +324,15 @@ def test_a_seed_on_dense_cortex_starts_its_front_from_the_bone_around_it():
     assert released[near] < 1.5 * reference[near]
     assert released[far] > 3.0 * released[near]  # the dense ridge is still a barrier
     assert arrival(on_cortex)[far] < 0.5 * released[far]  # without release the window falls back to flat
+
+
+def test_region_grow_cuts_from_a_seed_in_bone_when_the_first_click_is_not():
+    """A fragment's first click in fatty marrow or soft tissue (real CT 001's sacrum: -107 HU) must not
+    leave the baseline's min-cut between two touching bones without a seed for that fragment."""
+    ct, _, _ = _ridge_block()
+    truth = np.zeros(ct.shape, np.uint8)
+    truth[4:16, 4:16, 4:20], truth[4:16, 4:16, 20:36] = 1, 21
+    image, labels = sitk.GetImageFromArray(ct), sitk.GetImageFromArray(truth)
+    clicks = {1: np.array([[2.0, 2.0, 2.0], [10.0, 10.0, 10.0]]), 21: np.array([[30.0, 10.0, 10.0]])}  # x, y, z
+    result = seg.segment(image, clicks, "region-grow")
+    assert metrics.evaluate(labels, result.labels)["min_dice"] >= 0.8

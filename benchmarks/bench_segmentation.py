@@ -104,6 +104,16 @@ The 30-case table at the top (with Hausdorff distances) was not re-run this sess
 Also fixed: `metrics.evaluate(truth, segment(...).labels)` read freed memory (the array views outlived
 the last reference to the image, so a temporary result scored Dice 0); it now copies the arrays.
 
+Region-grow baseline on the real CTs: it failed outright (its sacrum label empty, every fragment scored 0)
+because its min-cut starts from each fragment's first seed, and real 001's first sacrum click lies in fatty
+marrow at -107 HU, outside the grown bone. The cut now starts from each fragment's first seed inside the
+bone. Region-grow, real CTs (seconds wall on an idle machine):
+
+| case | region-grow Dice per fragment | wall s |
+|---|---|---|
+| 001 | 1: 0.599, 11: 0.506, 12: 0.561, 21: 0.925 | 7.4 |
+| 002 | 1: 0.871, 11: 0.583, 12: 1.000, 13: 0.336, 21: 1.000 | 6.9 |
+
 ## 2026-12-15, session 6: the max-flow iterations compiled
 
 Profile of one simulated case (case_001 unilateral-3 of the registration bench, idle machine): 12.2 of 20.5 s
