@@ -114,6 +114,10 @@ bone. Region-grow, real CTs (seconds wall on an idle machine):
 | 001 | 1: 0.599, 11: 0.506, 12: 0.561, 21: 0.925 | 7.4 |
 | 002 | 1: 0.871, 11: 0.583, 12: 1.000, 13: 0.336, 21: 1.000 | 6.9 |
 
+Measured and not adopted: the fragments stage under the wide window with the 3 mm release (as the bones
+stage) instead of the flat one, 39 of the 40 cases: Dice 0.932 -> 0.915, success 89% -> 84% (fixes 013 and
+036, loses whole fragments in 001, 003, 023, 030).
+
 ## 2026-12-15, session 6: the max-flow iterations compiled
 
 Profile of one simulated case (case_001 unilateral-3 of the registration bench, idle machine): 12.2 of 20.5 s
