@@ -336,3 +336,29 @@ def test_region_grow_cuts_from_a_seed_in_bone_when_the_first_click_is_not():
     clicks = {1: np.array([[2.0, 2.0, 2.0], [10.0, 10.0, 10.0]]), 21: np.array([[30.0, 10.0, 10.0]])}  # x, y, z
     result = seg.segment(image, clicks, "region-grow")
     assert metrics.evaluate(labels, result.labels)["min_dice"] >= 0.8
+
+
+def test_bones_first_keeps_each_bones_fragments_inside_that_bone(phantom):
+    """The two stages compose: the fragments of the broken innominate (11, 12) fill the region the
+    bones stage gives the innominate, and the unbroken sacrum keeps its region unchanged."""
+    ct, truth, seeds = phantom
+    array = sitk.GetArrayFromImage(ct).astype(np.float32)
+    voxels = seg.seed_voxels(ct, seeds, array)
+    model = seg.adapt_to_seeds(seg.load_intensity_model(), array, voxels, ct.GetSpacing())
+    params = seg.CMFParameters()
+    labels, info = seg.cmf_segment_array(array, ct.GetSpacing(), voxels, model, params)
+    bones, _ = seg.cmf_solve(array, ct.GetSpacing(), {1: voxels[1], 2: np.concatenate([voxels[11], voxels[12]])},
+                             model, params, release_mm=params.bone_seed_release_mm,
+                             competition=params.bone_competition)
+    assert np.array_equal(labels == 1, bones == 1)
+    innominate = np.isin(labels, [11, 12])
+    assert not np.any(innominate & (bones != 2))
+    assert innominate.sum() >= 0.95 * np.sum(bones == 2)  # only the fracture gap may turn background
+    assert {"bones_iterations", "bone_2_iterations"} <= set(info)
+    assert metrics.evaluate(truth, _as_image(labels, ct))["min_dice"] >= 0.9
+
+
+def _as_image(array, reference):
+    image = sitk.GetImageFromArray(array)
+    image.CopyInformation(reference)
+    return image
