@@ -88,6 +88,24 @@ def run_case(folder: Path, settings: RegistrationSettings, names=("ap", "inlet")
 
 
 NOTES = """
+## Session 7: two cheap knobs for rotation, measured and not adopted
+
+First 20 cases (50 dislocated fragments), idle machine, 2 cores:
+
+| final level (2x) | mean mm / deg | median mm / deg | >= 50 mL deg | < 50 mL deg | wall s |
+|---|---|---|---|---|---|
+| population 12, 30 generations (default) | 0.61 / 0.63 | 0.49 / 0.44 | 0.36 | 1.07 | 8.3 |
+| population 24, 40 generations | 0.60 / 0.60 | 0.50 / 0.39 | 0.37 | 0.98 | 13.6 |
+| + a 1x level (0.75 mm samples, sigma 0.25), cases 002 and 010 only | | | | | 19 |
+
+Samples of 0.75 mm instead of 1 mm at 2x change nothing on these 1 mm CTs (a block cannot be smaller than a
+voxel). The geometry step's own error, measured as the rotation between the solved and the true C-arm
+frame (cases 000, 002, 008, 010): 0.08-0.51 deg per view, almost all of it out of plane (in plane
+<= 0.19 deg), so each fragment inherits up to ~0.5 deg about an axis in the detector plane; a 1x level did
+not reduce it (case 002 AP 0.08 -> 0.23 deg, case 010 AP 0.51 -> 0.57 deg). The out-of-plane rotation of a
+single view's geometry is what bounds the fragments' rotation; a view pair solved for one C-arm motion
+(if the C-arm's motion between the shots is known from its encoders) or a third view would constrain it.
+
 ## Session 6: a faster splatting kernel
 
 Profile of two warm registrations (cases 001 and 002, cProfile, idle machine): splatting 8.4 s and the GO
