@@ -103,7 +103,7 @@ voxel). The geometry step's own error, measured as the rotation between the solv
 frame (cases 000, 002, 008, 010): 0.08-0.51 deg per view, almost all of it out of plane (in plane
 <= 0.19 deg), so each fragment inherits up to ~0.5 deg about an axis in the detector plane; a 1x level did
 not reduce it (case 002 AP 0.08 -> 0.23 deg, case 010 AP 0.51 -> 0.57 deg). The out-of-plane rotation of a
-single view's geometry is what bounds the fragments' rotation; a view pair solved for one C-arm motion
+single view's geometry is a large part of the fragments' rotation error (large fragments: 0.36 deg); a view pair solved for one C-arm motion
 (if the C-arm's motion between the shots is known from its encoders) or a third view would constrain it.
 
 ## Session 6: a faster splatting kernel
