@@ -117,6 +117,11 @@ bone. Region-grow, real CTs (seconds wall on an idle machine):
 Measured and not adopted: the fragments stage under the wide window with the 3 mm release (as the bones
 stage) instead of the flat one, 39 of the 40 cases: Dice 0.932 -> 0.915, success 89% -> 84% (fixes 013 and
 036, loses whole fragments in 001, 003, 023, 030).
+The competition term between one bone's fragments too (weight 0.15 in the fragments stage), 40 cases:
+Dice 0.923, success 77% (fragments pulled toward the wrong geodesic Voronoi partition in 006, 021, 033).
+Not adopted. Nor was a slice-wise hole filling of each label (axial, or all three planes): real 001's sacrum
+0.726 -> 0.736, mean per fragment over both real CTs +0.005, simulated cases unchanged; the marrow it
+loses to background (80 of 215 mL) is not enclosed in any plane.
 
 ## 2026-12-15, session 6: the max-flow iterations compiled
 
