@@ -123,6 +123,22 @@ Not adopted. Nor was a slice-wise hole filling of each label (axial, or all thre
 0.726 -> 0.736, mean per fragment over both real CTs +0.005, simulated cases unchanged; the marrow it
 loses to background (80 of 215 mL) is not enclosed in any plane.
 
+More clicks along large contacts (a measurement of the seed protocol, not a change to it): the same 40 cases
+with extra seeds for each fragment that touches another fragment of its bone over >= 20 voxels (within
+1.5 mm): inner voxels (>= 2 mm deep, within 4 mm of the contact), chosen farthest-point until every such
+voxel is within 15 mm of a seed of that fragment - a user clicking "at the boundaries of the fragments"
+(study section 3.1) every 1.5 cm. 10.0 -> 13.1 clicks per case:
+
+| clicks | Dice mean | success | wall s |
+|---|---|---|---|
+| the simulator's (one per contact patch) | 0.930 | 87.5% | 12.1 |
+| + along large contacts, every 15 mm | 0.944 | 95.0% | 10.6 |
+
+Fixed 002, 013, 036, 039; 001 reaches 0.69 (21); 009 breaks (13: 0.88 -> 0.69). The within-bone failures
+are a matter of where the clicks are: the simulated user (`fracture.place_seeds`, one seed per contact
+patch) is sparser than the study's instructions. Changing it changes every cached case (cache version)
+and the benchmark protocol; both protocols should then be reported.
+
 ## 2026-12-15, session 6: the max-flow iterations compiled
 
 Profile of one simulated case (case_001 unilateral-3 of the registration bench, idle machine): 12.2 of 20.5 s
