@@ -781,7 +781,7 @@ def cmf_segment_array(ct: np.ndarray, spacing, seeds_kji: dict, model: Intensity
             result[mask] = labels[0]
             continue
         seeded = mask.copy()  # the box holds the seeds too: one outside the bone then comes out empty
-        seeded[tuple(np.concatenate([seeds_kji[label] for label in labels]).T)] = True
+        seeded[tuple(bone_seeds[bone].T)] = True
         box = bounding_box(seeded, 3)
         start = np.array([b.start for b in box])
         inside = mask[box]

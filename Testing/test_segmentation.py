@@ -13,6 +13,7 @@ from conftest import REAL_CT_DIR, require_shared
 from fracture_reduction.logic import io, metrics
 from fracture_reduction.logic import segmentation as seg
 from fracture_reduction.logic.errors import InputError
+from fracture_reduction.logic.geometry import box_image
 
 SPACING = (0.9, 1.0, 1.2)  # (x, y, z) mm: anisotropic on purpose
 
@@ -355,10 +356,4 @@ def test_bones_first_keeps_each_bones_fragments_inside_that_bone(phantom):
     assert not np.any(innominate & (bones != 2))
     assert innominate.sum() >= 0.95 * np.sum(bones == 2)  # only the fracture gap may turn background
     assert {"bones_iterations", "bone_2_iterations"} <= set(info)
-    assert metrics.evaluate(truth, _as_image(labels, ct))["min_dice"] >= 0.9
-
-
-def _as_image(array, reference):
-    image = sitk.GetImageFromArray(array)
-    image.CopyInformation(reference)
-    return image
+    assert metrics.evaluate(truth, box_image(labels, ct))["min_dice"] >= 0.9
