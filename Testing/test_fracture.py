@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 import SimpleITK as sitk
+from scipy import ndimage
 
 from fracture_reduction.cli import main
 from fracture_reduction.logic import io
@@ -14,6 +15,7 @@ from fracture_reduction.logic.projection import CArmGeometry
 from fracture_reduction.logic.simulation import fracture
 from fracture_reduction.logic.simulation.atlas import AtlasParameters, generate_atlas, generate_subject, prepare_reference
 from fracture_reduction.logic.simulation.case import ViewSettings, simulate_case
+from fracture_reduction.logic.simulation.ct import inpaint
 
 COARSE = AtlasParameters(spacing_mm=2.0, margin_mm=20.0)
 SMALL_VIEWS = ViewSettings(shape=(64, 64), pixel_size_mm=4.8)
@@ -108,10 +110,9 @@ def test_seeds_lie_deep_inside_their_fragment(simulated):
     _, case = simulated
     labels = sitk.GetArrayFromImage(case["labels"])
     spacing = case["labels"].GetSpacing()
-    from scipy import ndimage
     for f in case["fragments"]:
         points = case["seeds"][f["label"]]
-        # clicks spread over the fragment (1 small, up to 3 large) plus one per contact patch
+        # clicks spread over the fragment (1 small, up to 3 large) plus those along its contacts
         assert 1 <= len(points) <= (3 if f["dislocated"] else 1) + 2
         depth = ndimage.distance_transform_edt(labels == f["label"], sampling=spacing[::-1])
         for point in points:
@@ -142,6 +143,22 @@ def test_touching_fragments_get_a_seed_at_their_contact():
     assert len(fracture.place_seeds(left, image, 1, np.random.default_rng(seed), others=apart)) == 1
 
 
+def test_a_long_contact_gets_clicks_along_it():
+    # a 20 x 60 mm contact face at x = 29.5 mm: one click cannot serve all of it
+    image = sitk.Image([60, 70, 30], sitk.sitkUInt8)
+    left = np.zeros((30, 70, 60), bool)
+    left[5:25, 5:65, 5:30] = True
+    right = np.zeros_like(left)
+    right[5:25, 5:65, 30:55] = True
+    seeds = fracture.place_seeds(left, image, 1, np.random.default_rng(0), others=right)
+    extra = seeds[1:]
+    assert 2 <= len(extra) <= 4
+    assert np.all((extra[:, 0] < 29.5) & (extra[:, 0] >= 29.5 - fracture.SEED_DEPTH_MM))  # just inside left
+    face = np.argwhere(left & ndimage.binary_dilation(right))[:, ::-1]  # (x, y, z) of the contact voxels
+    served = np.linalg.norm(face[:, None, :] - seeds[None], axis=2).min(axis=1)
+    assert np.mean(served > fracture.CONTACT_SEED_MM) <= fracture.CONTACT_UNSERVED
+
+
 def test_gaps_left_behind_are_tissue_not_bone(simulated, subject):
     _, case = simulated
     healthy = sitk.GetArrayFromImage(subject["labels"])
@@ -149,6 +166,21 @@ def test_gaps_left_behind_are_tissue_not_bone(simulated, subject):
     ct = sitk.GetArrayFromImage(case["ct"]).astype(float)
     vacated = (healthy > 0) & (labels == 0)
     assert np.median(ct[vacated]) < 150  # inpainted soft tissue, not the bone that moved away
+
+
+def test_a_gap_beside_a_still_bone_is_filled_with_tissue_not_its_blur():
+    # tissue at 40 HU, a bone block at 800 HU, a vacated slab between them at x 20-29
+    tissue = np.full((20, 20, 60), 40.0, np.float32)
+    bone = np.zeros(tissue.shape, bool)
+    bone[:, :, 30:40] = True
+    values = np.where(bone, 800.0, tissue)
+    hole = np.zeros(tissue.shape, bool)
+    hole[:, :, 20:30] = True
+    blurred = inpaint(values, hole, (1.0, 1.0, 1.0))
+    filled = inpaint(values, hole, (1.0, 1.0, 1.0), sources=~bone)
+    assert blurred[hole].min() > 200  # interpolating from the bone smears it into the gap
+    np.testing.assert_allclose(filled[hole], 40.0, atol=1.0)
+    np.testing.assert_array_equal(filled[~hole], values[~hole])
 
 
 @pytest.fixture(scope="module")

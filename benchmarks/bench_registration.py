@@ -6,7 +6,7 @@ the nominal C-arm geometry with the ground-truth fragment labels and the CT (``r
 Per dislocated fragment: translation / rotation error against the true intraoperative pose, split in-plane
 / out-of-plane per view (geometry.transform_error along each view's true direction), success (< 5 mm and
 < 5 deg), wall and CPU seconds per registration, the machine's load. Cases are cached in
-``~/.cache/fracture-reduction/registration-bench-v1`` (a case takes minutes to simulate).
+``$FRACTURE_REDUCTION_CACHE/registration-bench-v2`` (a case takes minutes to simulate).
 
     nice -n 5 python benchmarks/bench_registration.py --cases 40 --minutes 60
 
@@ -29,12 +29,11 @@ import numpy as np
 
 from fracture_reduction.logic.projection import CArmGeometry
 from fracture_reduction.logic.registration import RegistrationSettings, register_files, registration_error
-from fracture_reduction.logic.simulation.atlas import builtin_atlas
+from fracture_reduction.logic.simulation.atlas import builtin_atlas, cache_dir
 from fracture_reduction.logic.simulation.case import simulate_case
 
 ROOT = Path(__file__).resolve().parent
-CACHE = Path(os.environ.get("FRACTURE_REDUCTION_CACHE", Path.home() / ".cache" / "fracture-reduction")) / \
-    "registration-bench-v1"
+CACHE = cache_dir() / "registration-bench-v2"  # v1: gaps inpainted from the bone beside them too
 
 
 def case_folder(k: int, simulate: bool) -> Path | None:

@@ -6,9 +6,9 @@
 Simulated cases: subject k of the built-in 1 mm atlas (40 subjects, seed 0), fractured by
 ``simulate_fracture`` in category ``CATEGORIES[k % 3]`` (so every category gets a third of the cases),
 with the simulator's seed clicks (``fracture.place_seeds``: 1 seed in small fragments, 2-3 in large ones,
-plus one near each patch where the fragment touches another without a visible gap, unless a seed is
-already within 10 mm of it). Cases are generated once into the cache
-(``$FRACTURE_REDUCTION_CACHE/segmentation-bench-v2``; v1 held the seeds before the contact seeds).
+plus clicks just inside each patch where the fragment touches another without a visible gap, until 90%
+of the patch is within 15 mm of a click). Cases are generated once into the cache
+(``$FRACTURE_REDUCTION_CACHE/segmentation-bench-v3``; v2 held one contact click per patch, v1 none).
 
 Real cases: the two PENGWIN fracture CTs of ``../shared/data/pelvic-fracture-ct`` (README there): the
 three masked bone CTs are summed and a soft-tissue background is added outside the bones (a smooth field
@@ -16,7 +16,7 @@ in 0-60 HU plus noise of SD 10 HU), cropped to the pelvis + 30 mm; fragments get
 (LI -> 11.., RI -> 21.., SA -> 1..) and each gets its seeds by the simulator's protocol,
 ``fracture.place_seeds(mask, image, count, rng, others=<the other fragments>)``: 1 seed, or 2-3 for a
 fragment of a fractured bone holding 30% of it or more, at least 4 mm deep and spread apart, plus the
-contact seeds where it touches another fragment.
+contact clicks along where it touches another fragment.
 
 Cases are segmented one at a time (SimpleITK's filters use every core, numpy one); the table reports
 Dice, Hausdorff distance and HD95 per fragment (mean +- SD over fragments), the success rate (cases with
@@ -263,7 +263,7 @@ never a boundary off by a voxel. Measured on the failing cases of the previous r
 """
 
 def case_folder() -> Path:
-    return cache_dir() / "segmentation-bench-v2"
+    return cache_dir() / "segmentation-bench-v3"
 
 
 def _make_case(k: int) -> str:

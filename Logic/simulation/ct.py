@@ -92,13 +92,15 @@ def synthesize_ct(distances: dict[int, np.ndarray], labels: sitk.Image, rng,
     return image
 
 
-def inpaint(values: np.ndarray, hole: np.ndarray, spacing, sigma_mm: float = 4.0, passes: int = 3) -> np.ndarray:
+def inpaint(values: np.ndarray, hole: np.ndarray, spacing, sigma_mm: float = 4.0, passes: int = 3,
+            sources: np.ndarray | None = None) -> np.ndarray:
     """Fill ``hole`` voxels of ``values`` from the surrounding tissue by normalised convolution.
 
     Each pass replaces hole voxels by the Gaussian-weighted mean of the known voxels around them, which
-    interpolates the surrounding tissue smoothly across the gap (the study's linear interpolation)."""
+    interpolates the surrounding tissue smoothly across the gap (the study's linear interpolation).
+    ``sources``: the voxels to interpolate from (default: all outside the hole)."""
     sigma = sigma_mm / np.asarray(spacing, dtype=float)[::-1]
-    known = (~hole).astype(np.float32)
+    known = (~hole if sources is None else sources & ~hole).astype(np.float32)
     filled = np.where(hole, 0.0, values).astype(np.float32)
     for _ in range(passes):
         weight = ndimage.gaussian_filter(known, sigma)

@@ -31,7 +31,8 @@ MAX_COLLISION_FRACTION = 0.002  # voxels shared with another bone, relative to t
 SEED_DEPTH_MM = 4.0
 CONTACT_MM = 1.5          # fragments closer than this show no gap in the CT: they are "connected"
 CONTACT_MIN_VOXELS = 20   # a contact patch smaller than this does not get its own seed
-CONTACT_SEED_MM = 10.0    # a seed this close to a contact patch already serves it
+CONTACT_SEED_MM = 15.0    # a click serves the contact within this distance: one click per ~3 cm of contact
+CONTACT_UNSERVED = 0.1    # ... clicked until no more than this fraction of a contact patch is unserved
 
 
 def check_category(category: str) -> tuple[int, int]:
@@ -163,15 +164,19 @@ def dislocate(fragments: list[dict], static: np.ndarray, image: sitk.Image, rng,
         occupied |= moved
 
 
-def compose_scene(ct: np.ndarray, image: sitk.Image, vacated: np.ndarray, fragments: list[dict],
-                  motion_key: str) -> np.ndarray:
-    """CT with ``vacated`` voxels inpainted from the tissue around them and each fragment's bone
-    pasted at its moved position (soft-edged, so partial-volume edges move with the bone)."""
+def compose_scene(ct: np.ndarray, image: sitk.Image, vacated: np.ndarray, bone: np.ndarray,
+                  fragments: list[dict], motion_key: str) -> np.ndarray:
+    """CT with ``vacated`` voxels inpainted from the soft tissue around them and each fragment's bone
+    pasted at its moved position (soft-edged, so partial-volume edges move with the bone).
+
+    ``bone``: the bone voxels of ``ct``. They and their partial-volume rim are not interpolated from:
+    a gap left beside a bone that stays is tissue, not a blur of that bone."""
     spacing = image.GetSpacing()
     hole = ndimage.binary_dilation(vacated, iterations=2)
     box = bounding_box(hole, pad=12)
     base = ct.astype(np.float32).copy()
-    base[box] = inpaint(base[box], hole[box], spacing)
+    soft_tissue = ~ndimage.binary_dilation(bone[box], iterations=2)
+    base[box] = inpaint(base[box], hole[box], spacing, sources=soft_tissue)
     alpha_total = np.zeros(ct.shape, np.float32)
     content = np.zeros(ct.shape, np.float32)
     for fragment in fragments:
@@ -198,9 +203,10 @@ def place_seeds(mask: np.ndarray, image: sitk.Image, count: int, rng, others: np
     clicks (farthest-point choice among deep voxels); in a fragment too thin for that, its deepest voxel.
 
     ``others`` (the other fragments' mask): where the fragment touches one of them (within
-    CONTACT_MM, no visible gap), one more seed as deep as possible near each contact patch unless a seed
-    is already within CONTACT_SEED_MM of it, as the study asks of a user for connected fragments
-    (section 3.1: "additional seed points may be placed at the boundaries of the fragments")."""
+    CONTACT_MM, no visible gap), more seeds just inside the fragment along each contact patch until
+    nearly all of it (1 - CONTACT_UNSERVED) is within CONTACT_SEED_MM of a seed, as the study asks of a user for
+    connected fragments (section 3.1: "additional seed points may be placed at the boundaries of the
+    fragments")."""
     spacing = np.array(image.GetSpacing()[::-1])
     pad = int(np.ceil(CONTACT_MM / spacing.min())) + 1
     box = bounding_box(mask, pad=pad)
@@ -222,20 +228,39 @@ def place_seeds(mask: np.ndarray, image: sitk.Image, count: int, rng, others: np
 
 
 def _contact_seeds(mask: np.ndarray, others: np.ndarray, depth: np.ndarray, spacing, chosen: list) -> list:
-    """Seeds (voxel indices in ``mask``'s box) near each patch where ``mask`` touches ``others``."""
+    """Seeds (voxel indices in ``mask``'s box) along each patch where ``mask`` touches ``others``.
+
+    Greedy cover, as a person clicks along a fracture line: each new seed is the inner voxel near the
+    patch that brings the most of its still unserved voxels within CONTACT_SEED_MM, until at most
+    CONTACT_UNSERVED of them are left (corners a person would not click for)."""
     gap = ndimage.distance_transform_edt(~others, sampling=spacing)
     patches, count = ndimage.label(mask & (gap <= CONTACT_MM), structure=np.ones((3, 3, 3)))
     sizes = np.bincount(patches.ravel(), minlength=count + 1)
     # candidates: inside the fragment, at least half the seed depth (or its deepest voxels) below its surface
-    inner = depth >= min(SEED_DEPTH_MM / 2.0, depth.max())
+    inner = np.argwhere(depth >= min(SEED_DEPTH_MM / 2.0, depth.max()))
+    seeds = [np.asarray(c) for c in chosen]
     added = []
     for patch in np.flatnonzero(sizes[1:] >= CONTACT_MIN_VOXELS) + 1:
-        to_patch = ndimage.distance_transform_edt(patches != patch, sampling=spacing)
-        if min(to_patch[tuple(c)] for c in chosen + added) <= CONTACT_SEED_MM:
-            continue
-        candidates = np.argwhere(inner)
-        added.append(candidates[np.argmin(to_patch[inner])])
+        points = np.argwhere(patches == patch)[::max(1, int(sizes[patch]) // 2000)]  # <= ~2000 points
+        unserved = _distances(points, np.array(seeds), spacing).min(axis=1) > CONTACT_SEED_MM
+        to_patch = ndimage.distance_transform_edt(patches != patch, sampling=spacing)[tuple(inner.T)]
+        candidates = inner[to_patch <= to_patch.min() + SEED_DEPTH_MM]  # the inner voxels next to the patch
+        candidates = candidates[::max(1, len(candidates) // 2000)]
+        reach = _distances(candidates, points, spacing) <= CONTACT_SEED_MM  # [candidate, point]
+        while unserved.mean() > CONTACT_UNSERVED:
+            best = int(np.argmax(reach[:, unserved].sum(axis=1)))
+            if not reach[best, unserved].any():
+                break  # no click near the patch reaches what is left (a patch longer than it is deep)
+            seeds.append(candidates[best])
+            added.append(candidates[best])
+            unserved &= ~reach[best]
     return added
+
+
+def _distances(a: np.ndarray, b: np.ndarray, spacing) -> np.ndarray:
+    """Distances (mm) between voxel indices ``a`` (n, 3) and ``b`` (m, 3): array (n, m)."""
+    scale = np.asarray(spacing, np.float32)
+    return np.linalg.norm((a[:, None, :] * scale) - (b[None, :, :] * scale), axis=2)
 
 
 # --- the whole case -----------------------------------------------------------------------------
@@ -285,10 +310,11 @@ def simulate_fracture(labels: sitk.Image, ct: sitk.Image, category: str, rng) ->
     atlas = sitk.GetArrayFromImage(labels)
     fragments = draw_fracture(atlas, labels, category, rng)
     moving = [f for f in fragments if f["dislocated"]]
-    preop_ct = compose_scene(sitk.GetArrayFromImage(ct), labels, np.any([f["mask"] for f in moving], axis=0),
-                             moving, "dislocation")
+    healthy_place = np.any([f["mask"] for f in moving], axis=0)
+    preop_place = np.any([f["moved"] for f in moving], axis=0)
+    preop_ct = compose_scene(sitk.GetArrayFromImage(ct), labels, healthy_place, atlas > 0, moving, "dislocation")
     preop = [dict(f, mask=f["moved"]) for f in moving]
-    intra_ct = compose_scene(preop_ct, labels, np.any([f["moved"] for f in moving], axis=0), preop,
+    intra_ct = compose_scene(preop_ct, labels, preop_place, (atlas > 0) & ~healthy_place | preop_place, preop,
                              "intraoperative")
     # Seeds go where the truth shows each fragment: where moved fragments overlap (the collision
     # tolerance), the label map gives the voxels to the later one, and a seed there would contradict it.
