@@ -181,6 +181,13 @@ def test_a_gap_beside_a_still_bone_is_filled_with_tissue_not_its_blur():
     assert blurred[hole].min() > 200  # interpolating from the bone smears it into the gap
     np.testing.assert_allclose(filled[hole], 40.0, atol=1.0)
     np.testing.assert_array_equal(filled[~hole], values[~hole])
+    # in a scene, a bone that stays one voxel from the vacated place keeps every voxel
+    image = sitk.Image([60, 20, 20], sitk.sitkInt16)
+    vacated = np.zeros(tissue.shape, bool)
+    vacated[:, :, 20:29] = True
+    scene = fracture.compose_scene(values, image, vacated, bone | vacated, [], "dislocation")
+    np.testing.assert_array_equal(scene[bone], 800)
+    assert np.all(np.abs(scene[vacated] - 40) <= 1)
 
 
 @pytest.fixture(scope="module")

@@ -47,6 +47,58 @@ REAL_CT_DIR = REPO.parent / "shared" / "data" / "pelvic-fracture-ct"
 
 # Hand-written notes of past runs, newest first; the report carries them below its table.
 NOTES = """
+## 2026-12-15, session 8: clicks along contacts, and vacated gaps filled with soft tissue
+
+The table at the top is this session's run: cache v3, 30 cases (10 per category), idle machine, 2 cores.
+
+**Why the Hausdorff distance stays high where Dice is good.** In the 40 registration-bench cases of
+session 7, fragments with Dice > 0.9 still had a median Hausdorff distance of 5.2 mm (10% over 27 mm).
+The farthest misassigned pieces of 12 such cases fall into four kinds:
+- The two innominates confused where a dislocated fragment presses on the other pubis at the symphysis
+  (6-20 mL; cases 1, 18, 27, 30). There the gap is closed (up to 221 face contacts) or filled by
+  partial-volume voxels of 300-400 HU.
+- A 150-250 HU smear that CMF took for bone, left where a fragment moved away from a bone that stays
+  (6-12 mL; cases 21, 27, 30). This was a simulator artefact: the gap was inpainted from every voxel
+  around it, the still bone's included.
+- Two fragments of one bone that touch (cases 9, 26). This is the known within-bone contact failure.
+- A thin dense process lost to background (case 25, a 0.6 mL piece joined to its fragment by a neck
+  that the coarse grid does not see). `keep_seeded_components` with 26- instead of 6-connectivity did not
+  change it: the piece is 21 mm from its fragment in the labels.
+
+**Simulator changes.** Every cached case changed, hence the cache versions (segmentation-bench-v3,
+registration-bench-v2).
+- A vacated gap is inpainted from the soft tissue around it only; the bones and their 2-voxel
+  partial-volume rim are excluded. In case 27, the voxels that were 150-250 HU now have a median of 42 HU.
+- The simulated user clicks along a contact. Seeds are added just inside each contact patch (>= 20
+  voxels within 1.5 mm of another fragment) by a greedy cover, until 90% of the patch is within 15 mm of
+  a click. Before, there was one click per patch, unless one was within 10 mm of it. This gives 10.0 ->
+  10.4 clicks per case.
+
+The 40 registration-bench cases (unilateral-2 and -3), CMF defaults:
+
+| cases | Dice mean +- SD | success | Hausdorff mm, mean (median) | HD95 mm, mean (median) |
+|---|---|---|---|---|
+| v1 (session 7; one contact click per patch, smeared gaps) | 0.930 +- 0.094 | 87.5% | 15.5 (7.5) | 5.4 (1.0) |
+| v2 (this session) | 0.941 +- 0.076 | 90.0% | 14.3 (6.0) | 4.8 (1.0) |
+
+Fixed: case 036 (22: 0.32 -> 0.79). Gained more than 0.05: 004, 005, 011, 015, 018, 025, 035. Lost more
+than 0.05: 009 (11 / 12: 0.87 / 0.91 -> 0.80 / 0.80) and 032 (11 / 12: 0.87 / 0.88 -> 0.76 / 0.80).
+Still failing: 001, 002, 013, 039.
+
+Real CTs: the new contact clicks take 001 from 1: 0.726, 11: 0.793, 12: 0.239, 21: 0.884 (session 7) to
+1: 0.723, 11: 0.907, 12: 0.962, 21: 0.881. The mean per fragment over both CTs goes from 0.819 to 0.914.
+The sacrum of 001 (fatty marrow, a click at -107 HU) is what remains.
+
+Measured and not adopted:
+- **Denser contact clicks** (15 -> 10 mm). This was estimated on 39 of the v2 cases by adding the 10 mm
+  cover's clicks to the cases' own (10.4 -> 14.5 clicks per case). Dice 0.943 -> 0.947, success 92.3%
+  either way (fixes 002, breaks 026), Hausdorff 14.3 -> 12.8 mm. 40% more clicks for little gain.
+- **The bones stage on a full-resolution geodesic** (fast marching at the CT's grid without a stop, the
+  coarse costs its block means), 4 cases with symphysis or sacroiliac confusion. Hausdorff 45 -> 2.2 mm
+  (case 1, fragment 11), 17.5 -> 2.8 (27, sacrum), 48 -> 23 (30, 21), but 43 -> 56 (18, 21). The geodesic
+  takes 9-13 s instead of about 2, so the case takes 17-25 s, over the 20 s goal. A cheaper way to show the
+  coarse grid a 1 mm gap would be needed.
+
 ## 2026-12-15, session 7: bones first, then each bone's fragments
 
 The session-6 finding was that the geodesic's window must depend on the pair of labels that meet: the

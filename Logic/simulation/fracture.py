@@ -172,7 +172,8 @@ def compose_scene(ct: np.ndarray, image: sitk.Image, vacated: np.ndarray, bone: 
     ``bone``: the bone voxels of ``ct``. They and their partial-volume rim are not interpolated from:
     a gap left beside a bone that stays is tissue, not a blur of that bone."""
     spacing = image.GetSpacing()
-    hole = ndimage.binary_dilation(vacated, iterations=2)
+    # the vacated voxels and their partial-volume rim, but not a bone that stays beside them
+    hole = ndimage.binary_dilation(vacated, iterations=2) & ~(bone & ~vacated)
     box = bounding_box(hole, pad=12)
     base = ct.astype(np.float32).copy()
     soft_tissue = ~ndimage.binary_dilation(bone[box], iterations=2)
