@@ -42,9 +42,12 @@ there would trap a front. So when the seeds name fragments of more than one bone
 11-20, 21-30 are one bone each) and some bone is broken, the bones are separated first, each seeded
 with all its fragments' seeds, under the wide window (a click on dense cortex starts its front from the
 bone around it, ``bone_seed_release_mm``) and with a competition term that keeps the nearer bone
-preferred where D2 has saturated (``bone_competition``); then each broken bone's fragments inside
-that bone alone, under the window that stops at the trabecular mean (``bones_first``,
-:func:`cmf_segment_array`).
+preferred where D2 has saturated (``bone_competition``). Then each broken bone's fragments are
+separated inside that bone alone, under the window that stops at the trabecular mean (``bones_first``,
+:func:`cmf_segment_array`). Option ``bone_fine_barriers`` gives each coarse voxel of the bones stage's
+geodesic the dearest local cost of its fine voxels, as a 1 mm joint gap, or the ridge where a
+dislocated pubis presses on the other, nearly vanishes in a 2 mm block mean. It is off: it helps the
+simulated cases but lost real CT 001's sacrum and right innominate (benchmarks/results/segmentation.md).
 
 It is solved coarse to fine, on narrow bands, in physical units (spacing, origin and direction of the
 CT honoured): on a grid of about 2 mm wherever labels compete (a fragment wherever its front arrives, or
@@ -618,6 +621,7 @@ class CMFParameters:
     bones_first: bool = True           # separate the bones (PENGWIN decades) first, then each bone's fragments
     bone_seed_release_mm: float = 3.0  # bones stage: a seed above the window starts from the bone within this
     bone_competition: float = 0.5      # bones stage: a bone pays this x (1 - exp(-(T_n - T_min) / L))
+    bone_fine_barriers: bool = False   # bones stage: a coarse voxel's geodesic cost is its dearest fine voxel's
     contest_margin_mm: float = np.inf  # a fragment competes where its T is within this of the nearest's
     max_edge: float = 8.0              # cap of the geodesic's exponent (local cost <= e^8)
     partial_volume_occupancy: float | None = 0.5  # bone fraction a surface voxel needs (None: off)
@@ -652,14 +656,24 @@ def partial_volume_probability(ct: np.ndarray, probability: np.ndarray, tissue_h
     return np.where(halo, np.minimum(probability, step), probability).astype(np.float32)
 
 
-def _block_mean(array: np.ndarray, factors) -> np.ndarray:
-    """Mean over blocks of ``factors`` voxels (z, y, x); the array is padded by edge values to a multiple."""
+def _blocks(array: np.ndarray, factors) -> np.ndarray:
+    """View [z, fz, y, fy, x, fx] of blocks of ``factors`` voxels; the array padded by edge values to a multiple."""
     pad = [(0, (-n) % f) for n, f in zip(array.shape, factors)]
     padded = np.pad(array, pad, mode="edge")
     shape = []
     for n, f in zip(padded.shape, factors):
         shape += [n // f, f]
-    return padded.reshape(shape).mean(axis=(1, 3, 5), dtype=np.float32)
+    return padded.reshape(shape)
+
+
+def _block_mean(array: np.ndarray, factors) -> np.ndarray:
+    """Mean over blocks of ``factors`` voxels (z, y, x)."""
+    return _blocks(array, factors).mean(axis=(1, 3, 5), dtype=np.float32)
+
+
+def _block_max(array: np.ndarray, factors) -> np.ndarray:
+    """Largest value of each block of ``factors`` voxels (z, y, x)."""
+    return _blocks(array, factors).max(axis=(1, 3, 5))
 
 
 def _block_repeat(array: np.ndarray, factors, shape) -> np.ndarray:
@@ -670,7 +684,8 @@ def _block_repeat(array: np.ndarray, factors, shape) -> np.ndarray:
 
 
 def seed_distances(ct: np.ndarray, spacing, seeds_kji: dict, probability: np.ndarray, model: IntensityModel,
-                   params: CMFParameters, stop: float = np.inf, release_mm: float | None = None) -> np.ndarray:
+                   params: CMFParameters, stop: float = np.inf, release_mm: float | None = None,
+                   fine: tuple | None = None) -> np.ndarray:
     """Geodesic arrival times T_n (mm-equivalent) from each label's seeds, [label, z, y, x].
 
     The front moves within the bone-like voxels (``probability`` >= 0.1, one-voxel holes closed) with
@@ -680,8 +695,10 @@ def seed_distances(ct: np.ndarray, spacing, seeds_kji: dict, probability: np.nda
     transition inside a bone costs little. If a seed lies above that window (a click on dense cortex,
     which its front could not leave cheaply), the window stops at the trabecular mean instead - or, with
     ``release_mm``, the window stays and that seed's front also starts from the bone-like voxels under the
-    window's top within ``release_mm`` of it. ``inf``
-    where the front does not reach (or beyond ``stop``)."""
+    window's top within ``release_mm`` of it. ``fine`` = (CT, spacing, block factors): the CT of which
+    ``ct`` is the block mean; each block's local cost is then its dearest fine voxel's, so that a gap or a
+    dense ridge thinner than a block stays a barrier. ``inf`` where the front does not reach (or beyond
+    ``stop``)."""
     low = model.soft_tissue[1]
     high = model.trabecular[1] + params.distance_window_sd * model.trabecular[2]
     seed_hu = np.concatenate([ct[tuple(v.T)] for v in seeds_kji.values()])
@@ -695,15 +712,24 @@ def seed_distances(ct: np.ndarray, spacing, seeds_kji: dict, probability: np.nda
                 ball = _ball_around(dense, release_mm, spacing, ct.shape)
                 ball = ball[(ct[tuple(ball.T)] <= high) & (probability[tuple(ball.T)] >= 0.1)]
                 starts[label] = np.unique(np.concatenate([voxels, ball]), axis=0)
-    windowed = np.clip(ct, low, high)
-    gradient = gradient_magnitude(windowed, spacing, max(params.gradient_sigma_mm, 0.5 * max(spacing)))
+    if fine is None:
+        exponent = _cost_exponent(ct, spacing, low, high, params)
+    else:
+        fine_ct, fine_spacing, factors = fine
+        exponent = _block_max(_cost_exponent(fine_ct, fine_spacing, low, high, params), factors)
     domain = ndimage.binary_closing(probability >= 0.1, np.ones((3, 3, 3), bool), border_value=0)
     domain |= probability >= 0.1
     for voxels in seeds_kji.values():
         domain[tuple(voxels.T)] = True
-    exponent = np.minimum(gradient / np.float32(params.distance_gradient_scale), np.float32(params.max_edge))
     speed = np.where(domain, np.exp(-exponent), 0).astype(np.float32)
     return np.stack([geodesic_distance(speed, spacing, voxels, stop) for voxels in starts.values()])
+
+
+def _cost_exponent(ct: np.ndarray, spacing, low: float, high: float, params: CMFParameters) -> np.ndarray:
+    """|grad I_w| / s_w of the geodesic's local cost exp(.), I_w = ``ct`` clipped to [low, high], capped at
+    ``max_edge``."""
+    gradient = gradient_magnitude(np.clip(ct, low, high), spacing, max(params.gradient_sigma_mm, 0.5 * max(spacing)))
+    return np.minimum(gradient / np.float32(params.distance_gradient_scale), np.float32(params.max_edge))
 
 
 def seed_costs(arrival: np.ndarray, params: CMFParameters, competition: float = 0.0) -> np.ndarray:
@@ -770,7 +796,7 @@ def cmf_segment_array(ct: np.ndarray, spacing, seeds_kji: dict, model: Intensity
     bone_seeds = {bone: np.concatenate([seeds_kji[label] for label in labels]) for bone, labels in bones.items()}
     # the stages' seconds add up over the bones and the fragments solves
     bone_map, info = cmf_solve(ct, spacing, bone_seeds, model, params, timer, params.bone_seed_release_mm,
-                               params.bone_competition)
+                               params.bone_competition, params.bone_fine_barriers)
     info = {"bones_" + k: v for k, v in info.items()}
     result = np.zeros(ct.shape, np.uint8)
     tissue = np.float32(model.soft_tissue[1])
@@ -794,9 +820,11 @@ def cmf_segment_array(ct: np.ndarray, spacing, seeds_kji: dict, model: Intensity
 
 
 def cmf_solve(ct: np.ndarray, spacing, seeds_kji: dict, model: IntensityModel, params: CMFParameters,
-              timer: StageTimer | None = None, release_mm: float | None = None, competition: float = 0.0) -> tuple:
+              timer: StageTimer | None = None, release_mm: float | None = None, competition: float = 0.0,
+              fine_barriers: bool = False) -> tuple:
     """One N-label CMF solve of all ``seeds_kji`` labels at once (``release_mm``: see
-    :func:`seed_distances`; ``competition``: see :func:`seed_costs`).
+    :func:`seed_distances`; ``competition``: see :func:`seed_costs`; ``fine_barriers``: the coarse
+    geodesic takes each block's dearest fine local cost, see ``fine`` in :func:`seed_distances`).
 
     Coarse to fine. On a grid of about ``coarse_mm`` the geodesic distances are computed and the
     N-label problem is solved wherever labels compete: every fragment whose T is within
@@ -829,7 +857,8 @@ def cmf_solve(ct: np.ndarray, spacing, seeds_kji: dict, model: IntensityModel, p
         # at the coarse level for the competition over the whole bone; at the CT's resolution, where
         # thin gaps show, up to where D2 has saturated, for the costs
         arrival = seed_distances(coarse_ct, coarse_spacing, coarse_seeds, coarse_probability, model, params,
-                                 release_mm=release_mm)
+                                 release_mm=release_mm,
+                                 fine=(ct, spacing, factors) if two_levels and fine_barriers else None)
         if two_levels and params.fine_geodesic:
             fine_costs = seed_costs(seed_distances(ct, spacing, seeds_kji, probability, model, params,
                                                    stop=4.0 * params.distance_scale_mm, release_mm=release_mm),

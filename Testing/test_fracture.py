@@ -121,13 +121,18 @@ def test_seeds_lie_deep_inside_their_fragment(simulated):
             assert depth[tuple(index)] >= min(fracture.SEED_DEPTH_MM, depth.max()) - 1e-6
 
 
-def test_touching_fragments_get_a_seed_at_their_contact():
-    # two boxes side by side, touching over a face at x = 29.5 mm
-    image = sitk.Image([60, 30, 30], sitk.sitkUInt8)
-    left = np.zeros((30, 30, 60), bool)
-    left[5:25, 5:25, 5:30] = True
+def _touching_boxes(length_mm: int):
+    """Image and two boxes side by side (1 mm voxels), touching over a 20 x ``length_mm`` face at x = 29.5 mm."""
+    image = sitk.Image([60, length_mm + 10, 30], sitk.sitkUInt8)
+    left = np.zeros((30, length_mm + 10, 60), bool)
+    left[5:25, 5:length_mm + 5, 5:30] = True
     right = np.zeros_like(left)
-    right[5:25, 5:25, 30:55] = True
+    right[5:25, 5:length_mm + 5, 30:55] = True
+    return image, left, right
+
+
+def test_touching_fragments_get_a_seed_at_their_contact():
+    image, left, right = _touching_boxes(20)
     contact_x = 29.5
     # a random click far from the contact (the first of the rng seeds 0-19 that gives one)
     seed = next(k for k in range(20) if contact_x - fracture.place_seeds(
@@ -144,12 +149,7 @@ def test_touching_fragments_get_a_seed_at_their_contact():
 
 
 def test_a_long_contact_gets_clicks_along_it():
-    # a 20 x 60 mm contact face at x = 29.5 mm: one click cannot serve all of it
-    image = sitk.Image([60, 70, 30], sitk.sitkUInt8)
-    left = np.zeros((30, 70, 60), bool)
-    left[5:25, 5:65, 5:30] = True
-    right = np.zeros_like(left)
-    right[5:25, 5:65, 30:55] = True
+    image, left, right = _touching_boxes(60)  # one click cannot serve a 20 x 60 mm face
     seeds = fracture.place_seeds(left, image, 1, np.random.default_rng(0), others=right)
     extra = seeds[1:]
     assert 2 <= len(extra) <= 4

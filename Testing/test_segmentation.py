@@ -304,6 +304,28 @@ def test_geodesic_pays_for_climbing_a_contact_ridge_unless_the_seed_is_on_it():
     assert arrival(on_ridge, 2.0) == pytest.approx(arrival(on_ridge, 0.0))  # a seed on the ridge: fallback
 
 
+def test_a_gap_thinner_than_a_coarse_voxel_stays_a_barrier_with_fine_barriers():
+    """A 1 mm gap of tissue between two trabecular blocks nearly vanishes in the 2 mm block mean; with
+    ``fine`` each coarse voxel takes its dearest fine voxel's cost, so crossing the gap stays dear."""
+    ct = np.full((20, 20, 40), 40.0, np.float32)
+    ct[4:16, 4:16, 4:36] = 320.0
+    ct[:, :, 19] = 40.0  # the gap, one voxel
+    ct = ndimage.gaussian_filter(ct, 0.6)
+    model = seg.load_intensity_model()
+    params = seg.CMFParameters()
+    factors = (2, 2, 2)
+    coarse = seg._block_mean(ct, factors)
+    probability = seg.bone_probability(coarse, model)
+    seeds = {1: np.array([[5, 5, 4]])}
+    near, far = (5, 5, 8), (5, 5, 12)  # coarse voxels 8 mm before and after the gap
+
+    def jump(fine):
+        arrival = seg.seed_distances(coarse, (2.0, 2.0, 2.0), seeds, probability, model, params, fine=fine)[0]
+        return arrival[far] - arrival[near]
+
+    assert jump((ct, (1.0, 1.0, 1.0), factors)) > 2.5 * jump(None)
+
+
 def test_a_seed_on_dense_cortex_starts_its_front_from_the_bone_around_it():
     """Under the wide window a click on dense cortex would have to climb down into the trabecular bone;
     with ``release_mm`` its front starts from the bone under the window's top within that radius, so the

@@ -87,6 +87,17 @@ def run_case(folder: Path, settings: RegistrationSettings, names=("ap", "inlet")
 
 
 NOTES = """
+## Session 8: the cases re-simulated (cache v2), no registration change
+
+The simulator now inpaints a vacated place from soft tissue only, and no longer erases the edge of a still
+bone beside it in the intraoperative scene (up to 2 voxels had been filled with tissue there). The CTs and
+fluoroscopy images changed, and with them the inlet view's placement error: the Poisson noise of the AP
+image draws from the same random stream, so the two runs are different samples, not the same cases again.
+Table above, 40 cases, idle machine: 0.89 / 0.72 (median 0.65 / 0.48), 98% success, geometry 0.53 mm,
+8.51 s. Session 7 on v1: 0.69 / 0.77 (median 0.49 / 0.41), 99%, geometry 0.39 mm, 8.15 s. An intermediate
+run on v2 cases without the still-bone fix gave 1.00 / 0.84 (median 0.65 / 0.48), 97% success,
+geometry 0.55 mm.
+
 ## Session 7: two cheap knobs for rotation, measured and not adopted
 
 First 20 cases (50 dislocated fragments), idle machine, 2 cores:

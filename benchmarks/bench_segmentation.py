@@ -65,6 +65,28 @@ The farthest misassigned pieces of 12 such cases fall into four kinds:
   that the coarse grid does not see). `keep_seeded_components` with 26- instead of 6-connectivity did not
   change it: the piece is 21 mm from its fragment in the labels.
 
+**Measured and not adopted: fine barriers in the bones stage** (option `bone_fine_barriers`, off). The
+bones stage's coarse geodesic (2 mm) takes its local cost from the block-mean CT, in which a 1 mm joint
+gap or the ridge where a dislocated pubis presses on the other nearly vanishes. With the option each
+coarse voxel takes the dearest local cost of its fine voxels (block maximum of the fine exponent); the
+fragments stage is unchanged (there a ridge must not trap a front). Tested on a 1 mm gap between two
+trabecular blocks: crossing it on the 2 mm grid costs 3.7 x more. The 40 registration-bench cases (v2),
+CMF:
+
+| bones stage | Dice mean +- SD | success | Hausdorff mm, mean (median) | HD95 mm, mean (median) | wall s |
+|---|---|---|---|---|---|
+| block-mean costs (default) | 0.941 +- 0.076 | 90.0% | 14.3 (6.0) | 4.8 (1.0) | (shared machine) |
+| fine barriers | 0.944 +- 0.075 | 90.0% | 12.6 (5.0) | 4.3 (1.0) | 11.7 |
+
+Hausdorff drops where the bones met: case 18 (11: 30 -> 6 mm), 30 (11: 61 -> 27; 21: 50 -> 20), 34
+(21: 51 -> 17), 7 (21: 45 -> 10), 33 (sacrum 18 -> 4.6); case 19's fragment 12 0.75 -> 0.91. The 30-case
+bench with the option: Dice 0.941 +- 0.079, Hausdorff 13.1 +- 16.2 mm, HD95 4.5, success 93%, 13.2 s
+(18.3 CPU) per case, against 0.939 / 14.5 / 4.6 / 93% / 11.0 s (15.0) without. But real CT 001 lost its
+sacrum and right innominate (1: 0.723 -> 0.426, 21: 0.881 -> 0.076; real mean 0.914 -> 0.784), so it stays
+off. Not diagnosed: a guess is that the maximum over a block of the noisier real bone's texture slows
+every front alike, and a single click in fatty marrow then loses its bone. A block percentile instead of
+the maximum is the next thing to try, on the real CTs first.
+
 **Simulator changes.** Every cached case changed, hence the cache versions (segmentation-bench-v3,
 registration-bench-v2).
 - A vacated gap is inpainted from the soft tissue around it only; the bones and their 2-voxel
@@ -94,10 +116,10 @@ Measured and not adopted:
   cover's clicks to the cases' own (10.4 -> 14.5 clicks per case). Dice 0.943 -> 0.947, success 92.3%
   either way (fixes 002, breaks 026), Hausdorff 14.3 -> 12.8 mm. 40% more clicks for little gain.
 - **The bones stage on a full-resolution geodesic** (fast marching at the CT's grid without a stop, the
-  coarse costs its block means), 4 cases with symphysis or sacroiliac confusion. Hausdorff 45 -> 2.2 mm
-  (case 1, fragment 11), 17.5 -> 2.8 (27, sacrum), 48 -> 23 (30, 21), but 43 -> 56 (18, 21). The geodesic
-  takes 9-13 s instead of about 2, so the case takes 17-25 s, over the 20 s goal. A cheaper way to show the
-  coarse grid a 1 mm gap would be needed.
+  coarse costs its block means), 4 cases with symphysis or sacroiliac confusion, before the fine
+  barriers. Hausdorff 45 -> 2.2 mm (case 1, fragment 11), 17.5 -> 2.8 (27, sacrum), 48 -> 23 (30, 21),
+  but 43 -> 56 (18, 21). The geodesic takes 9-13 s instead of about 2, so the case takes 17-25 s, over
+  the 20 s goal.
 
 ## 2026-12-15, session 7: bones first, then each bone's fragments
 

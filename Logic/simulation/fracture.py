@@ -205,9 +205,9 @@ def place_seeds(mask: np.ndarray, image: sitk.Image, count: int, rng, others: np
 
     ``others`` (the other fragments' mask): where the fragment touches one of them (within
     CONTACT_MM, no visible gap), more seeds just inside the fragment along each contact patch until
-    nearly all of it (1 - CONTACT_UNSERVED) is within CONTACT_SEED_MM of a seed, as the study asks of a user for
-    connected fragments (section 3.1: "additional seed points may be placed at the boundaries of the
-    fragments")."""
+    nearly all of it (1 - CONTACT_UNSERVED) is within CONTACT_SEED_MM of a seed, as the study asks of a
+    user for connected fragments (section 3.1: "additional seed points may be placed at the boundaries
+    of the fragments")."""
     spacing = np.array(image.GetSpacing()[::-1])
     pad = int(np.ceil(CONTACT_MM / spacing.min())) + 1
     box = bounding_box(mask, pad=pad)
