@@ -85,7 +85,10 @@ bench with the option: Dice 0.941 +- 0.079, Hausdorff 13.1 +- 16.2 mm, HD95 4.5,
 sacrum and right innominate (1: 0.723 -> 0.426, 21: 0.881 -> 0.076; real mean 0.914 -> 0.784), so it stays
 off. Not diagnosed: a guess is that the maximum over a block of the noisier real bone's texture slows
 every front alike, and a single click in fatty marrow then loses its bone. A block percentile instead of
-the maximum is the next thing to try, on the real CTs first.
+the maximum (a dev monkeypatch, real CTs only): the 75th percentile breaks real 001 too (1: 0.444, 21:
+0.156); the median leaves it near the default (1: 0.696, 11: 0.898, 12: 0.957, 21: 0.859, against 0.723 /
+0.907 / 0.962 / 0.881); real 002 is the same under all three. So real 001's bones balance on a knife's
+edge, and its sacrum (the click in fatty marrow) wants fixing before this lever is tried again.
 
 **Simulator changes.** Every cached case changed, hence the cache versions (segmentation-bench-v3,
 registration-bench-v2).
