@@ -15,6 +15,7 @@ import logging
 import numpy as np
 import SimpleITK as sitk
 from scipy import ndimage
+from scipy.spatial.distance import cdist
 from scipy.spatial.transform import Rotation
 
 from fracture_reduction.logic.errors import InputError
@@ -239,29 +240,22 @@ def _contact_seeds(mask: np.ndarray, others: np.ndarray, depth: np.ndarray, spac
     sizes = np.bincount(patches.ravel(), minlength=count + 1)
     # candidates: inside the fragment, at least half the seed depth (or its deepest voxels) below its surface
     inner = np.argwhere(depth >= min(SEED_DEPTH_MM / 2.0, depth.max()))
-    seeds = [np.asarray(c) for c in chosen]
+    scale = np.asarray(spacing, float)
     added = []
     for patch in np.flatnonzero(sizes[1:] >= CONTACT_MIN_VOXELS) + 1:
-        points = np.argwhere(patches == patch)[::max(1, int(sizes[patch]) // 2000)]  # <= ~2000 points
-        unserved = _distances(points, np.array(seeds), spacing).min(axis=1) > CONTACT_SEED_MM
+        points = np.argwhere(patches == patch)[::max(1, int(sizes[patch]) // 2000)] * scale  # <= ~2000, mm
+        unserved = cdist(points, np.array(list(chosen) + added) * scale).min(axis=1) > CONTACT_SEED_MM
         to_patch = ndimage.distance_transform_edt(patches != patch, sampling=spacing)[tuple(inner.T)]
         candidates = inner[to_patch <= to_patch.min() + SEED_DEPTH_MM]  # the inner voxels next to the patch
         candidates = candidates[::max(1, len(candidates) // 2000)]
-        reach = _distances(candidates, points, spacing) <= CONTACT_SEED_MM  # [candidate, point]
+        reach = cdist(candidates * scale, points) <= CONTACT_SEED_MM  # [candidate, point]
         while unserved.mean() > CONTACT_UNSERVED:
             best = int(np.argmax(reach[:, unserved].sum(axis=1)))
             if not reach[best, unserved].any():
-                break  # no click near the patch reaches what is left (a patch longer than it is deep)
-            seeds.append(candidates[best])
+                break  # what is left is out of reach of every click next to the patch
             added.append(candidates[best])
             unserved &= ~reach[best]
     return added
-
-
-def _distances(a: np.ndarray, b: np.ndarray, spacing) -> np.ndarray:
-    """Distances (mm) between voxel indices ``a`` (n, 3) and ``b`` (m, 3): array (n, m)."""
-    scale = np.asarray(spacing, np.float32)
-    return np.linalg.norm((a[:, None, :] * scale) - (b[None, :, :] * scale), axis=2)
 
 
 # --- the whole case -----------------------------------------------------------------------------
