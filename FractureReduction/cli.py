@@ -90,6 +90,8 @@ def _setup_register(parser):
                         help="one or two pairs: fluoroscopy image and its geometry JSON")
     parser.add_argument("--plan", help="plan folder: adds the guidance (the motion still to apply per fragment)")
     parser.add_argument("--ct", help="the preoperative CT: DRRs weighted by bone density instead of binary")
+    parser.add_argument("--known-geometry", action="store_true",
+                        help="the geometry files are exact (calibrated or tracked C-arm): solve the fragments only")
     _add_common_output(parser, "registration folder")
 
 
@@ -167,11 +169,13 @@ def run_plan(args) -> int:
 
 
 def run_register(args) -> int:
-    from fracture_reduction.logic.registration import register_files
+    from fracture_reduction.logic.registration import RegistrationSettings, register_files
     if len(args.views) not in (2, 4):
         raise InputError(f"--views {' '.join(args.views)}: give one or two pairs IMAGE GEOMETRY.json")
     views = list(zip(args.views[0::2], args.views[1::2]))
-    folder = register_files(args.labels, views, args.out, plan_dir=args.plan, ct_path=args.ct, overwrite=args.overwrite)
+    settings = RegistrationSettings(known_geometry=args.known_geometry)
+    folder = register_files(args.labels, views, args.out, plan_dir=args.plan, ct_path=args.ct, overwrite=args.overwrite,
+                            settings=settings)
     print(f"registration written to {folder}")
     return 0
 

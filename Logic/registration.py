@@ -97,7 +97,8 @@ class RegistrationSettings:
     footprint); ``highpass_mm``: the fixed image
     loses its Gaussian blur of this scale (soft tissue's smooth ramps, e.g. the body outline, whose
     coherent gradients a small fragment's edges could otherwise align with); ``refine_geometry``: the level of the final 9-DoF geometry search (None: rigid C-arm
-    motion only); a fragment is ``reliable`` when its own final GO is at least ``reliable_go`` and not
+    motion only); ``known_geometry``: the views' geometries are exact (a calibrated or tracked C-arm), so
+    step 1 only scores the reference bodies at them; a fragment is ``reliable`` when its own final GO is at least ``reliable_go`` and not
     below its starting GO, and its motion is inside 90% of the bound. The first ``joint_levels`` levels
     solve all moving bodies jointly, the others each body on its own. Each body's motion from its
     preoperative pose is confined to ``max_translation_mm`` / ``max_rotation_deg`` (a penalty outside;
@@ -113,6 +114,7 @@ class RegistrationSettings:
     highpass_mm: float = 10.0
     moving_fraction: float = 0.05
     refine_geometry: Level | None = None
+    known_geometry: bool = False
     reliable_go: float = 0.2
     joint_levels: int = 0
     max_translation_mm: float = 25.0
@@ -641,9 +643,21 @@ def solve_geometries(sample: Sampler, views, reference: list[int], moving: list[
                      timer: StageTimer, scores: dict) -> list[CArmGeometry]:
     """Step 1 (Eq. 9a): each view's geometry from the reference bodies at their CT poses: a rigid
     C-arm motion per level (the bodies' best rigid motion, inverted), then optionally the 9-DoF
-    refinement at the last level, kept only if it raises GO."""
+    refinement at the last level, kept only if it raises GO. With ``settings.known_geometry`` the
+    given geometries stay, and the reference bodies' GO at them is recorded for the reliability check."""
     geometries = [g for _, g in views]
     identity = np.eye(4)[None]
+    if settings.known_geometry:
+        level = settings.levels[-1]
+        with timer.stage("geometry, known: scored"):
+            body = [sample(reference, level.sample_mm)]
+            hidden = [sample(moving, max(level.sample_mm, 3.0), weighted=False)] if moving else []
+            for k, (image, _) in enumerate(views):
+                fixed = _require(prepare_view(image, geometries[k], level, settings, body, identity, hidden=hidden),
+                                 k, reference)
+                score = float(_score([fixed], body, identity[None], [fixed.projection()], settings.chunk)[0])
+                scores[f"geometry_{k}_{level.downsample}x"] = (score, score)
+        return geometries
     for number, level in enumerate(settings.levels):
         with timer.stage(f"geometry, {level.downsample}x"):
             body = [sample(reference, level.sample_mm)]

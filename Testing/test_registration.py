@@ -257,6 +257,24 @@ def test_single_view_registration(scene):
     assert error["views"][0]["in_plane_mm"] < 2.0, error  # one view sees depth and tilt poorly
 
 
+def test_known_geometry_is_kept_and_checked(scene):
+    """A calibrated C-arm: the given geometries stay as they are, the fragment is solved at them, and a
+    geometry that does not show the reference bones where they are is flagged, not trusted."""
+    labels, truths = scene["labels"], scene["truths"]
+    images = [sitk.GetArrayFromImage(sitk.ReadImage(path)) for path, _ in scene["views"]]
+    settings = replace(FAST, known_geometry=True)
+    result = reg.register(labels, list(zip(images, truths)), [1, 11], None, settings)
+    assert result.geometries == truths
+    error = reg.registration_error(result.poses[21], scene["motion"], scene["centroid"], [t.view_direction for t in truths])
+    assert error["translation_mm"] <= 1.5 and error["rotation_deg"] <= 1.5, error
+    assert result.reliable[1] and result.reliable[11]
+    isocenter = reg.sample_body(labels, [1, 11, 21], 4.0).centroid
+    wrong = [t.moved(rigid_matrix([25.0, 0.0, 15.0, 0.0, 0.0, 0.1], isocenter)) for t in truths]
+    result = reg.register(labels, list(zip(images, wrong)), [1, 11], None, settings)
+    assert result.geometries == wrong
+    assert not result.reliable[1] and any("geometry unreliable" in w for w in result.warnings)
+
+
 def test_bad_input(scene, tmp_path):
     folder = scene["folder"]
     labels, views = folder / "labels.nii.gz", scene["views"]

@@ -34,13 +34,14 @@ from pathlib import Path
 
 import numpy as np
 import SimpleITK as sitk
+from scipy.spatial.transform import Rotation
 
 from fracture_reduction.logic import io, planning
 from fracture_reduction.logic import template as tm
 from fracture_reduction.logic.geometry import compose, transform_error
 from fracture_reduction.logic.simulation import fracture
 from fracture_reduction.logic.simulation.anatomy import BONE_NAMES
-from fracture_reduction.logic.simulation.atlas import builtin_atlas, load_atlas
+from fracture_reduction.logic.simulation.atlas import AtlasParameters, builtin_atlas, load_atlas, prepare_reference
 
 RESULTS = Path(__file__).resolve().parent / "results"
 CATEGORIES = ("unilateral-2", "unilateral-3", "bilateral-2")
@@ -121,6 +122,34 @@ def run_case(atlas_dir: Path, atlas: dict, subject: int, category: str, spacing:
     return record
 
 
+def information_floor(category: str, params: AtlasParameters = AtlasParameters(), draws: int = 100_000,
+                      seed: int = 0) -> tuple[float, float]:
+    """A lower bound (mm at the bone centroid, deg) on any planner's mean error for the dislocated
+    innominates of ``category`` on the built-in atlas: the mean effect of the generator's rotations that
+    nothing in a case observes (:func:`atlas.draw_poses`), drawn on the reference pelvis. Each
+    innominate's own turn about its sacroiliac-symphysis axis moves neither joint; with both innominates
+    dislocated, the sacrum's nod against them (about the left-right axis through the sacroiliac joints;
+    the innominates' shared nod adds to it) moves no joint either. The free motions and the random joint
+    gaps are left out, so the true floor is higher."""
+    reference = prepare_reference()
+    joints, rng = reference.joint_centers, np.random.default_rng(seed)
+    center = 0.5 * (joints["left_sacroiliac"] + joints["right_sacroiliac"])
+    bones = ((3, "left_sacroiliac"), (2, "right_sacroiliac")) if category == "bilateral-2" else ((2, "right_sacroiliac"),)
+    nod_sd = np.hypot(params.sacrum_nod_sd_deg, params.innominate_shared_sd_deg) if category == "bilateral-2" else 0.0
+    mm, deg = [], []
+    for bone, joint in bones:
+        axis = joints["pubic_symphysis"] - joints[joint]
+        turns = np.radians(rng.normal(0, params.innominate_own_sd_deg, draws))[:, None] * axis / np.linalg.norm(axis)
+        nods = np.radians(rng.normal(0, nod_sd, draws))[:, None] * np.array([1.0, 0.0, 0.0])
+        own, nod = Rotation.from_rotvec(turns), Rotation.from_rotvec(nods)
+        centroid = reference.centroids[bone]
+        # the nod about the sacroiliac axis, then the own turn about the axis through this joint
+        moved = nod.apply(own.apply(centroid - joints[joint]) + joints[joint] - center) + center
+        mm.append(np.linalg.norm(moved - centroid, axis=1))
+        deg.append(np.degrees((nod * own).magnitude()))
+    return float(np.mean(mm)), float(np.mean(deg))
+
+
 def summary(rows: list[dict]) -> dict:
     mm = np.array([r["mm"] for r in rows])
     deg = np.array([r["deg"] for r in rows])
@@ -141,8 +170,8 @@ def report(records: list[dict], meta: dict, detection: list[dict]) -> str:
              "below). Error per dislocated fragment: residual plan o dislocation at the healthy centroid (mm), "
              "rotation angle (deg). Mean +- SD over fragments.", "",
              "| category | cases | fragments | adaptive mm | adaptive deg | within 5 mm & 5 deg | mirror mm | "
-             "mirror deg | mirror within 5 | study adaptive | study mirror | goal (adaptive) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "mirror deg | mirror within 5 | study adaptive | study mirror | goal (adaptive) | floor of this atlas |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     checks = []
     for category in CATEGORIES:
         cases = [r for r in records if r["category"] == category]
@@ -153,6 +182,7 @@ def report(records: list[dict], meta: dict, detection: list[dict]) -> str:
         mirror = summary(mirror_rows) if mirror_rows else None
         study = STUDY[category]
         goal = GOALS[category]
+        floor = information_floor(category)
         cells = [category, str(len(cases)), str(adaptive["n"]),
                  f"{adaptive['mm'][0]:.2f} +- {adaptive['mm'][1]:.2f}",
                  f"{adaptive['deg'][0]:.2f} +- {adaptive['deg'][1]:.2f}", f"{adaptive['within_5']:.0f} %"]
@@ -162,18 +192,23 @@ def report(records: list[dict], meta: dict, detection: list[dict]) -> str:
         s = study["adaptive"]
         cells += [f"{s[0]} +- {s[1]} mm, {s[2]} +- {s[3]} deg",
                   f"{study['mirror'][0]} mm, {study['mirror'][2]} deg" if study["mirror"] else "n/a",
-                  f"<= {goal[0]} mm, <= {goal[1]} deg"]
+                  f"<= {goal[0]} mm, <= {goal[1]} deg", f">= {floor[0]:.2f} mm, >= {floor[1]:.2f} deg"]
         lines.append("| " + " | ".join(cells) + " |")
-        checks.append((f"{category}: adaptive {adaptive['mm'][0]:.2f} mm <= {goal[0]} mm",
-                       adaptive["mm"][0] <= goal[0]))
-        checks.append((f"{category}: adaptive {adaptive['deg'][0]:.2f} deg <= {goal[1]} deg",
-                       adaptive["deg"][0] <= goal[1]))
+        for value, target, least, unit in ((adaptive["mm"][0], goal[0], floor[0], "mm"),
+                                           (adaptive["deg"][0], goal[1], floor[1], "deg")):
+            below = f" (the goal is below this atlas's floor, {least:.2f} {unit})" if target < least else ""
+            checks.append((f"{category}: adaptive {value:.2f} {unit} <= {target} {unit}{below}", value <= target))
         checks.append((f"{category}: {adaptive['within_5']:.0f} % of fragments within 5 mm and 5 deg >= 95 %",
                        adaptive["within_5"] >= 95.0))
         if mirror:
             checks.append((f"{category}: adaptive {adaptive['mm'][0]:.2f} mm < mirror {mirror['mm'][0]:.2f} mm",
                            adaptive["mm"][0] < mirror["mm"][0]))
-    lines += ["", "Percentiles of the adaptive error (median / 90 %):", ""]
+    lines += ["", "Floor of this atlas: a lower bound on any planner's mean error, from the generator's rotations "
+              "that nothing in a case observes (`information_floor`: each innominate's own turn about its "
+              "sacroiliac-symphysis axis, SD 2 deg; with both innominates dislocated also the sacrum's nod "
+              "against them, SD 4 deg with the innominates' shared 1.5 deg), at the reference bone centroid; "
+              "free motions and joint gaps left out. A goal below it cannot be met on this atlas by any method.",
+              "", "Percentiles of the adaptive error (median / 90 %):", ""]
     for category in CATEGORIES:
         rows = [f for r in records if r["category"] == category for f in r["adaptive"]["fragments"]]
         if rows:

@@ -55,7 +55,9 @@ def cpu_seconds() -> float:
 def run_case(folder: Path, settings: RegistrationSettings, names=("ap", "inlet")) -> dict:
     """Register one case; errors of its dislocated fragments and the seconds it took."""
     case = json.loads((folder / "case.json").read_text())
-    views = [(folder / "views" / f"{n}.mha", folder / "views" / f"{n}_geometry.json") for n in names]
+    # a calibrated C-arm is given its true geometry; otherwise the registration starts from the nominal one
+    given = "geometry_true" if settings.known_geometry else "geometry"
+    views = [(folder / "views" / f"{n}.mha", folder / "views" / f"{n}_{given}.json") for n in names]
     truths = [CArmGeometry.load(folder / "views" / f"{n}_geometry_true.json") for n in names]
     with tempfile.TemporaryDirectory() as scratch:
         wall, cpu = time.perf_counter(), cpu_seconds()
@@ -87,6 +89,38 @@ def run_case(folder: Path, settings: RegistrationSettings, names=("ap", "inlet")
 
 
 NOTES = """
+## Session 9: where the error comes from, and a calibrated C-arm
+
+The geometry step is half of the error. The first 20 cases (50 dislocated fragments) registered twice,
+once as above and once with each view's true geometry put in place of step 1 (a dev monkeypatch; idle
+machine): 0.72 -> 0.26 mm and 0.65 -> 0.42 deg mean (median 0.54 -> 0.21 mm, 0.50 -> 0.30 deg);
+fragments >= 50 mL 0.40 -> 0.21 deg, smaller ones 1.06 -> 0.77 deg. The rotation error's RMS about the
+LPS axes (left-right, anterior-posterior, superior-inferior), solved geometry: 0.48 / 0.52 / 0.63 deg;
+true geometry: 0.44 / 0.18 / 0.32 deg. What is left with the true geometry is mostly a turn about the
+left-right axis, which lies in both detector planes (AP and inlet differ by a tilt about it), so both
+views see it out of plane.
+
+The geometry step's own error (first 30 cases, 60 views): 0.50 mm mean reprojection, 0.17 deg in plane,
+0.20 deg out of plane, source 3.1 mm from the truth. It is the objective, not the search: at the 2x level
+GO at the solved geometry beats GO at the true one in 19 of the 20 views of cases 0-9 (e.g. case 1 AP
+0.4269 against 0.4190). Variants of the geometry step on cases 0-11 (24 views; mean reprojection mm):
+default 0.60; fixed image not high-passed 0.43 (0.51 with another CMA-ES seed, against 0.51 for the
+default with that seed, so within the search's noise); high-pass 20 / 40 mm 0.57 / 0.41; mask percentile
+0 / 25 / 75: 0.60 / 0.54 / 0.62; the moved fragments' true footprints also left out of the mask 0.57.
+None is a clear gain, so step 1 is unchanged.
+
+A calibrated or tracked C-arm (new: `RegistrationSettings.known_geometry`, `register --known-geometry`)
+skips step 1 and only scores the reference bones at the given geometry for the reliability flag. The 40
+cases with their true geometry: `results/registration_known_geometry.md` (load 1.4-3.2, other jobs
+beside it, so its times are upper bounds):
+
+| geometry | mean mm / deg | median mm / deg | >= 50 mL mm / deg | < 50 mL mm / deg | success |
+|---|---|---|---|---|---|
+| solved from the nominal one (table above) | 0.89 / 0.72 | 0.65 / 0.48 | 0.63 / 0.41 | 1.32 / 1.24 | 98% |
+| known (calibrated C-arm) | 0.39 / 0.56 | 0.22 / 0.29 | 0.22 / 0.22 | 0.66 / 1.12 | 99% |
+
+With the geometry known, fragments of 50 mL and more meet the 0.3 deg goal; the small ones (one failure
+among them: case_037's 15 mL fragment 23, flagged unreliable) do not.
 ## Session 8: the cases re-simulated (cache v2), no registration change
 
 The simulator now inpaints a vacated place from soft tissue only, and no longer erases the edge of a still
@@ -287,14 +321,16 @@ def _mean_sd(values) -> str:
     return f"{values.mean():.2f} +- {values.std():.2f}" if len(values) else "-"
 
 
-def table(results: list[dict], names, settings: RegistrationSettings, started: str) -> str:
+def table(results: list[dict], names, settings: RegistrationSettings, started: str, notes: bool = True) -> str:
     """The markdown report of ``results``."""
     lines = ["# 3D-2D registration benchmark", "",
              f"Run {started} on `nproc` = {os.cpu_count()} cores; load average (the run's own threads "
              f"included) during the run {min(r['load'] for r in results):.1f}-{max(r['load'] for r in results):.1f}. "
              f"{len(results)} simulated cases ({', '.join(sorted({r['category'] for r in results}))}), views "
-             f"{' + '.join(names)}, started from the preoperative poses and the nominal geometry (C-arm placed "
-             "with 10 mm / 2 deg SD error), ground-truth labels, CT-weighted DRRs.", "",
+             f"{' + '.join(names)}, started from the preoperative poses and "
+             + ("the true geometry, kept (`known_geometry`: a calibrated C-arm)" if settings.known_geometry else
+                "the nominal geometry (C-arm placed with 10 mm / 2 deg SD error)")
+             + ", ground-truth labels, CT-weighted DRRs.", "",
              f"Settings: levels {[tuple(vars(l).values()) for l in settings.levels]} (downsample, sample mm, "
              f"population, sigma mm, sigma deg, max generations), geometry sigma {settings.geometry_sigma_mm} mm / "
              f"{settings.geometry_sigma_deg} deg, 9-DoF refinement "
@@ -337,7 +373,7 @@ def table(results: list[dict], names, settings: RegistrationSettings, started: s
         frags = ", ".join(f"{f['label']}: {f['translation_mm']:.2f} / {f['rotation_deg']:.2f}" for f in r["fragments"])
         lines.append(f"| {r['case']} | {frags} | {' / '.join(f'{g:.2f}' for g in r['geometry_reprojection_mm'])} | "
                      f"{r['seconds']:.1f} | {r['cpu_seconds']:.1f} | {r['load']:.1f} |")
-    return "\n".join(lines) + "\n" + NOTES
+    return "\n".join(lines) + "\n" + (NOTES if notes else "")
 
 
 def main() -> None:
@@ -360,7 +396,7 @@ def main() -> None:
     json_path, md_path = out / f"{args.name}.json", out / f"{args.name}.md"
     if args.report_only:
         results = json.loads(json_path.read_text())
-        md_path.write_text(table(results, args.views, settings, args.report_only))
+        md_path.write_text(table(results, args.views, settings, args.report_only, args.name == "registration"))
         return
     started, deadline = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), time.time() + 60 * args.minutes
     results, done = [], set()
@@ -381,7 +417,7 @@ def main() -> None:
               [(f["label"], round(f["translation_mm"], 2), round(f["rotation_deg"], 2)) for f in results[-1]["fragments"]],
               flush=True)
         json_path.write_text(json.dumps(results, indent=1) + "\n")
-        md_path.write_text(table(results, args.views, settings, started))
+        md_path.write_text(table(results, args.views, settings, started, args.name == "registration"))
 
 if __name__ == "__main__":
     main()
