@@ -151,9 +151,10 @@ def run_planning(labels: sitk.Image, template_path, method: str = "adaptive") ->
 
 
 def run_registration(labels: sitk.Image, views: list[tuple[sitk.Image, Path]], plan: list[dict] | None,
-                     ct: sitk.Image | None = None) -> dict:
+                     ct: sitk.Image | None = None, known_geometry: bool = False) -> dict:
     """registration.json of ``fracture_reduction.logic.registration.register_files`` run on the label
-    map, (2D image, geometry JSON) views and plan written to a scratch folder, as the CLI does."""
+    map, (2D image, geometry JSON) views and plan written to a scratch folder, as the CLI does;
+    ``known_geometry``: the geometries are exact (``RegistrationSettings.known_geometry``)."""
     from fracture_reduction.logic import registration
     with tempfile.TemporaryDirectory(prefix="fracture-reduction-") as scratch:
         scratch = Path(scratch)
@@ -170,7 +171,8 @@ def run_registration(labels: sitk.Image, views: list[tuple[sitk.Image, Path]], p
         if ct is not None:
             io.write_image(scratch / "ct.nii.gz", ct)
         registration.register_files(scratch / "labels.nii.gz", pairs, scratch / "registration", plan_dir=plan_dir,
-                                    ct_path=scratch / "ct.nii.gz" if ct is not None else None)
+                                    ct_path=scratch / "ct.nii.gz" if ct is not None else None,
+                                    settings=registration.RegistrationSettings(known_geometry=known_geometry))
         return io.read_json(scratch / "registration" / "registration.json")
 
 
@@ -201,6 +203,7 @@ if IN_SLICER:
         view1Geometry: Path
         view2Image: slicer.vtkMRMLScalarVolumeNode
         view2Geometry: Path
+        knownGeometry: bool = False
         segmentation: slicer.vtkMRMLSegmentationNode
 else:
     class _OutsideSlicer:
@@ -344,7 +347,7 @@ class FractureReductionWidget(ScriptedLoadableModuleWidget, VTKObservationMixin)
             views.append((p.view2Image, p.view2Geometry))
 
         def register():
-            result = self.logic.register(p.segmentation, p.ctVolume, views, self._plan)
+            result = self.logic.register(p.segmentation, p.ctVolume, views, self._plan, p.knownGeometry)
             unreliable = [f["label"] for f in result["fragments"] if not f.get("reliable", True)]
             return "registered" + (f"; unreliable: {unreliable}" if unreliable else "")
         self._run("Register", register)
@@ -446,10 +449,11 @@ class FractureReductionLogic(ScriptedLoadableModuleLogic):
         fill_table(table, PLAN_TABLE_COLUMNS, plan_rows(fragments, labels))
         return fragments, table
 
-    def register(self, segmentationNode, ctNode, views, plan=None) -> dict:
+    def register(self, segmentationNode, ctNode, views, plan=None, knownGeometry: bool = False) -> dict:
         """Register the fragments to the fluoroscopy ``views`` [(volume node, geometry JSON path)].
         Makes per fragment transform nodes "registered N" (preoperative -> intraoperative) and, with a
-        plan, "guidance N", and per view an overlay volume "guidance overlay K". Returns
+        plan, "guidance N", and per view an overlay volume "guidance overlay K"; ``knownGeometry``: the
+        geometry files are exact (calibrated C-arm), only the fragments are solved. Returns
         registration.json's content."""
         from fracture_reduction.logic.projection import CArmGeometry
         from fracture_reduction.widgets.guidance_view import guidance_layers, overlay
@@ -457,7 +461,7 @@ class FractureReductionLogic(ScriptedLoadableModuleLogic):
         labels = self.labelsFromSegmentation(segmentationNode, ctNode)
         ct = sitkUtils.PullVolumeFromSlicer(ctNode)
         images = [(_view_image(node), Path(geometry)) for node, geometry in views]
-        result = run_registration(labels, images, plan, ct)
+        result = run_registration(labels, images, plan, ct, knownGeometry)
         poses = {int(f["label"]): io.read_matrix(f["matrix"]) for f in result["fragments"]}
         for label, matrix in poses.items():
             transform = slicer.mrmlScene.AddNewNodeByClass("vtkMRMLLinearTransformNode", f"registered {label}")
