@@ -639,6 +639,15 @@ def _full_resolution(coarse: CArmGeometry, factor: int) -> CArmGeometry:
                    shape=(coarse.shape[0] * factor, coarse.shape[1] * factor))
 
 
+def _reference_views(sample: Sampler, views, geometries, level: Level, settings, reference, moving) -> tuple:
+    """The reference bodies sampled for ``level``, and every view prepared for them at ``geometries``
+    (the pixels around the moving fragments, where the CT has them, left out of the masks)."""
+    body = [sample(reference, level.sample_mm)]
+    hidden = [sample(moving, max(level.sample_mm, 3.0), weighted=False)] if moving else []
+    return body, [_require(prepare_view(image, geometries[k], level, settings, body, np.eye(4)[None], hidden=hidden),
+                           k, reference) for k, (image, _) in enumerate(views)]
+
+
 def solve_geometries(sample: Sampler, views, reference: list[int], moving: list[int], settings,
                      timer: StageTimer, scores: dict) -> list[CArmGeometry]:
     """Step 1 (Eq. 9a): each view's geometry from the reference bodies at their CT poses: a rigid
@@ -650,23 +659,17 @@ def solve_geometries(sample: Sampler, views, reference: list[int], moving: list[
     if settings.known_geometry:
         level = settings.levels[-1]
         with timer.stage("geometry, known: scored"):
-            body = [sample(reference, level.sample_mm)]
-            hidden = [sample(moving, max(level.sample_mm, 3.0), weighted=False)] if moving else []
-            for k, (image, _) in enumerate(views):
-                fixed = _require(prepare_view(image, geometries[k], level, settings, body, identity, hidden=hidden),
-                                 k, reference)
+            body, fixed_views = _reference_views(sample, views, geometries, level, settings, reference, moving)
+            for k, fixed in enumerate(fixed_views):
                 score = float(_score([fixed], body, identity[None], [fixed.projection()], settings.chunk)[0])
                 scores[f"geometry_{k}_{level.downsample}x"] = (score, score)
         return geometries
     for number, level in enumerate(settings.levels):
         with timer.stage(f"geometry, {level.downsample}x"):
-            body = [sample(reference, level.sample_mm)]
-            hidden = [sample(moving, max(level.sample_mm, 3.0), weighted=False)] if moving else []
+            body, fixed_views = _reference_views(sample, views, geometries, level, settings, reference, moving)
             sigma = (settings.geometry_sigma_mm, settings.geometry_sigma_deg) if number == 0 else \
                 (level.sigma_mm, level.sigma_deg)
-            for k, (image, _) in enumerate(views):
-                fixed = _require(prepare_view(image, geometries[k], level, settings, body, identity, hidden=hidden),
-                                 k, reference)
+            for k, fixed in enumerate(fixed_views):
                 pose, after, before = solve_rigid([fixed], body, identity, level, settings, *sigma,
                                                   settings.seed + 10 * k + number)
                 # the bodies did not move: the C-arm did, by the inverse
@@ -675,11 +678,8 @@ def solve_geometries(sample: Sampler, views, reference: list[int], moving: list[
     if settings.refine_geometry is not None:
         level = settings.refine_geometry
         with timer.stage("geometry, 9-DoF refinement"):
-            body = [sample(reference, level.sample_mm)]
-            hidden = [sample(moving, max(level.sample_mm, 3.0), weighted=False)] if moving else []
-            for k, (image, _) in enumerate(views):
-                fixed = _require(prepare_view(image, geometries[k], level, settings, body, identity, hidden=hidden),
-                                 k, reference)
+            body, fixed_views = _reference_views(sample, views, geometries, level, settings, reference, moving)
+            for k, fixed in enumerate(fixed_views):
                 refined, after, before = solve_geometry_9dof(fixed, body, level, settings, settings.seed + 100 + k)
                 scores[f"geometry_{k}_9dof"] = (before, after)
                 if after > before:
