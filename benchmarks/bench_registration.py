@@ -107,7 +107,11 @@ GO at the solved geometry beats GO at the true one in 19 of the 20 views of case
 default 0.60; fixed image not high-passed 0.43 (0.51 with another CMA-ES seed, against 0.51 for the
 default with that seed, so within the search's noise); high-pass 20 / 40 mm 0.57 / 0.41; mask percentile
 0 / 25 / 75: 0.60 / 0.54 / 0.62; the moved fragments' true footprints also left out of the mask 0.57.
-None is a clear gain, so step 1 is unchanged.
+None is a clear gain, so step 1 is unchanged. Nor did a polish of each view's geometry by gradient
+correlation (GC, which weighs edge strength, so edge positions, where GO weighs only orientation; CMA-ES
+from the GO solution, population 12, 30 generations, 0.5 mm / 0.5 deg) on cases 0-2: 0.36 -> 0.35 mm mean
+reprojection over the 6 views, three better and three worse. GC at the true geometry beats GC at the GO
+solution in 7 of 12 views (cases 0-5), NCC of the high-passed image in 3 of 12.
 
 A calibrated or tracked C-arm (new: `RegistrationSettings.known_geometry`, `register --known-geometry`)
 skips step 1 and only scores the reference bones at the given geometry for the reliability flag. The 40

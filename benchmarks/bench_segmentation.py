@@ -47,6 +47,31 @@ REAL_CT_DIR = REPO.parent / "shared" / "data" / "pelvic-fracture-ct"
 
 # Hand-written notes of past runs, newest first; the report carries them below its table.
 NOTES = """
+## 2026-12-15, session 9: real CTs and the partial-volume rule (measured, not changed)
+
+Where real CT 001 loses Dice (default options, the bench's seeds): its sacrum misses 82 mL (of 215) to
+background, median 92 HU (fatty marrow, bone probability ~0); but its innominates miss a 1-3 mm shell over
+the whole bone (fragment 11: 34 mL in one piece, 21: 44 mL; median 196-219 HU, bone probability 0.99-1.0,
+median depth 2.6-2.7 mm inside the annotation). That shell is the partial-volume rule at work
+(`partial_volume_occupancy`): the data set's annotators include the rim voxels between cortex and tissue,
+the rule (and the simulator's labels) count a surface voxel as bone only if it is at least half bone. Real
+CTs, CMF Dice per fragment (001: 1, 11, 12, 21; 002: 1, 11, 12, 13, 21), idle machine:
+
+| partial-volume rule | real 001 | real 002 | mean; min |
+|---|---|---|---|
+| occupancy 0.5 (default) | 0.723, 0.907, 0.962, 0.881 | 0.909, 0.966, 0.947, 0.962, 0.973 | 0.914; 0.723 |
+| occupancy 0.3 | 0.743, 0.940, 0.972, 0.903 | 0.755, 0.986, 0.978, 0.976, 0.836 | 0.899; 0.743 |
+| occupancy 0.15 | 0.751, 0.963, 0.976, 0.920 | 0.759, 0.992, 0.986, 0.978, 0.841 | 0.907; 0.751 |
+| off | 0.752, 0.964, 0.977, 0.930 | 0.759, 0.992, 0.986, 0.979, 0.841 | 0.909; 0.752 |
+| only in gaps narrower than 3 or 5 mm between dense cortices (a dev variant) | as off | as off | 0.909; 0.752 |
+
+Without the rule 7 of the 9 fragments gain (to 0.93-0.99), but real 002's bones stage gives 71.5 mL of the
+right innominate (one click) to the sacrum (two clicks) across the sacroiliac joint, which the trimmed rim
+had kept apart. Restricting the rule to voxels with cortex above the rule's threshold (cortical mean - 1 SD
+of the shipped model) on both sides within 3-5 mm behaves as no rule at all: at that joint the rule does
+not act through such a gap (or the real cortex there is below the threshold). Next: keep the annotators' rim at free
+surfaces while the bones stage still sees the sacroiliac joint (the joint's cost on the 2 mm grid).
+
 ## 2026-12-15, session 8: clicks along contacts, and vacated gaps filled with soft tissue
 
 The table at the top is this session's run: cache v3, 30 cases (10 per category), idle machine, 2 cores.
