@@ -25,6 +25,9 @@ def _setup_segment(parser):
     parser.add_argument("ct", help="CT image (NIfTI, NRRD, MetaImage or a DICOM folder)")
     parser.add_argument("seeds", help="seed points: .mrk.json (labels = fragment labels) or CSV label,x,y,z")
     parser.add_argument("--method", choices=["cmf", "region-grow"], default="cmf")
+    parser.add_argument("--rim", type=float, default=0.0, metavar="MM",
+                        help="CMF: each fragment also takes the bone-like partial-volume rim within MM, as clinical "
+                             "annotations count it (default 0: voxels at least half bone)")
     _add_common_output(parser, "label map")
 
 
@@ -154,7 +157,8 @@ def run_atlas(args) -> int:
 
 def run_segment(args) -> int:
     from fracture_reduction.logic.segmentation import segment_files
-    result = segment_files(args.ct, args.seeds, args.out, args.method, args.overwrite)
+    options = {"rim_mm": args.rim} if args.rim else {}
+    result = segment_files(args.ct, args.seeds, args.out, args.method, args.overwrite, **options)
     print(f"{len(result['labels'])} fragments ({', '.join(map(str, result['labels']))}) written to {result['out']} "
           f"in {sum(result['seconds'].values()):.1f} s")
     return 0

@@ -583,6 +583,27 @@ def keep_seeded_components(labels: np.ndarray, seeds_kji: dict) -> np.ndarray:
     return labels
 
 
+def grow_rim(labels: np.ndarray, bone_like: np.ndarray, spacing, reach_mm: float) -> np.ndarray:
+    """Each label takes the background voxels that are ``bone_like`` and reachable from it through such
+    voxels in face steps within ``reach_mm`` (steps of the finest spacing), unless another label reaches
+    them too: the partial-volume rim that annotators count as bone (in place, returned). A gap between
+    two labels stays background, since both reach it."""
+    steps = max(1, int(round(reach_mm / min(spacing))))
+    faces = ndimage.generate_binary_structure(3, 1)
+    free = bone_like & (labels == 0)
+    claimed = np.zeros(labels.shape, labels.dtype)
+    contested = np.zeros(labels.shape, bool)
+    for value in np.unique(labels[labels > 0]):
+        box = bounding_box(labels == value, steps + 1)
+        own = labels[box] == value
+        reached = ndimage.binary_dilation(own, faces, iterations=steps, mask=free[box] | own) & ~own
+        contested[box] |= reached & (claimed[box] != 0)
+        claimed[box][reached & (claimed[box] == 0)] = value
+    take = (claimed > 0) & ~contested
+    labels[take] = claimed[take]
+    return labels
+
+
 def fill_cavities(labels: np.ndarray, values, spacing=None, closing_mm: float = 0.0) -> np.ndarray:
     """Fill the background cavities each label encloses (marrow darker than soft tissue), in place; with
     ``closing_mm``, also the background pits and channels narrower than that (a morphological closing of
@@ -626,6 +647,7 @@ class CMFParameters:
     max_edge: float = 8.0              # cap of the geodesic's exponent (local cost <= e^8)
     partial_volume_occupancy: float | None = 0.5  # bone fraction a surface voxel needs (None: off)
     partial_volume_cortex_sd: float = 1.0  # ... beside cortex denser than cortical mean - this many SD
+    rim_mm: float = 0.0                # labels then take the bone-like rim within this, as annotators do (0: off)
     coarse_mm: float = 2.0             # voxel size of the coarse level (one level if the CT is coarser)
     fine_margin: float | None = None   # fine level: voxels whose best label wins by more are not solved
     fragment_band: int = 2             # fine level: fragments compete this many coarse voxels into bone
@@ -1174,6 +1196,9 @@ def segment(ct: sitk.Image, seeds: dict, method: str = "cmf", **options) -> Segm
         if params.adapt_intensity:
             model = adapt_to_seeds(model, crop, local, spacing)
         labels, info = cmf_segment_array(crop, spacing, local, model, params, timer)
+        if params.rim_mm:
+            with timer.stage("rim"):
+                grow_rim(labels, bone_probability(crop, model) > 0.5, spacing, params.rim_mm)
     else:
         labels, info = region_grow_array(crop, spacing, local, model, params, timer)
     with timer.stage("output"):

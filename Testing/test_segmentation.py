@@ -122,6 +122,24 @@ def test_keep_seeded_components_gives_orphans_to_the_fragment_they_touch():
     assert np.all(out[1:4, 1:4, 0:3] == 11)
 
 
+
+def test_grow_rim_takes_a_free_surface_rim_but_not_a_gap_between_labels():
+    labels = np.zeros((7, 7, 20), np.uint8)
+    labels[2:5, 2:5, 2:8] = 1
+    labels[2:5, 2:5, 10:16] = 2          # two voxels of gap between 1 and 2 (x = 8, 9)
+    bone_like = np.zeros(labels.shape, bool)
+    bone_like[1:6, 1:6, 1:17] = True     # a one-voxel rim all round both, and the gap
+    bone_like[3, 3, 19] = True           # bone-like, but reached only through tissue
+    out = seg.grow_rim(labels.copy(), bone_like, (1.0, 1.0, 1.0), 2.0)
+    assert np.all(out[1, 2:5, 2:8] == 1) and np.all(out[2:5, 2:5, 1] == 1)   # the rim joins its label
+    assert np.all(out[2:5, 2:5, 16] == 2)
+    assert np.all(out[2:5, 2:5, 8:10] == 0)                                  # both reach the gap: it stays open
+    assert out[3, 3, 19] == 0
+    assert np.all(out[labels > 0] == labels[labels > 0])                      # labels only grow
+    bone_like[3, 3, 16:19] = True        # a bone-like line leading away from 2: taken up to the reach only
+    out = seg.grow_rim(labels.copy(), bone_like, (1.0, 1.0, 1.0), 2.0)
+    assert out[3, 3, 17] == 2 and out[3, 3, 18] == 0 and out[3, 3, 19] == 0
+
 # --- bad input ----------------------------------------------------------------------------------
 
 def test_seed_outside_the_image_is_named(phantom):

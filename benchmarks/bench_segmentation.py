@@ -72,6 +72,21 @@ of the shipped model) on both sides within 3-5 mm behaves as no rule at all: at 
 not act through such a gap (or the real cortex there is below the threshold). Next: keep the annotators' rim at free
 surfaces while the bones stage still sees the sacroiliac joint (the joint's cost on the 2 mm grid).
 
+Done so, as an option: `rim_mm` (`segment --rim MM`), off by default. After the segmentation each label
+takes the background voxels that the intensity model calls bone (before the partial-volume rule) and
+that it reaches through such voxels within `rim_mm`, unless another label reaches them too (so a joint
+gap or fracture cleft stays open). It is a label convention, not a better segmentation: on simulated
+cases, whose labels hold the voxels at least half bone, it costs Dice (10 cases, 0, 3, ..., 27, CMF:
+0.958 -> 0.901, success 100% both, HD95 2.4 -> 3.1 mm); on the real CTs, whose annotators count the rim:
+
+| rim | real 001 (1, 11, 12, 21) | real 002 (1, 11, 12, 13, 21) | mean; min |
+|---|---|---|---|
+| off (default) | 0.723, 0.907, 0.962, 0.881 | 0.909, 0.966, 0.947, 0.962, 0.973 | 0.914; 0.723 |
+| 2 mm | 0.757, 0.939, 0.985, 0.911 | 0.940, 0.995, 0.995, 0.985, 0.998 | 0.945; 0.757 |
+| 3 mm (the table's "annotators' convention" row) | 0.764, 0.943, 0.987, 0.914 | 0.942, 0.996, 0.996, 0.985, 0.998 | 0.947; 0.764 |
+
+What is left on the real CTs is 001's fatty sacral marrow (0.76) and its right innominate (0.91).
+
 ## 2026-12-15, session 8: clicks along contacts, and vacated gaps filled with soft tissue
 
 The table at the top is this session's run: cache v3, 30 cases (10 per category), idle machine, 2 cores.
@@ -449,9 +464,9 @@ def real_cases() -> list[dict]:
     return cases
 
 
-# The real CTs were masked by the data set's authors: outside the bone there is no partial-volume halo,
-# which the CMF's partial-volume rule expects of a CT; this variant turns it off (and closes pits).
-MASKED_CT_OPTIONS = {"partial_volume_occupancy": None, "closing_mm": 5.0}
+# The real CTs' annotators count the partial-volume rim as bone; the simulator's labels and the CMF's
+# partial-volume rule hold the voxels at least half bone. This variant takes the rim back (rim_mm).
+ANNOTATION_OPTIONS = {"rim_mm": 3.0}
 
 
 def run_case(ct: sitk.Image, truth: sitk.Image, seeds: dict, method: str, save=None, **options) -> dict:
@@ -506,10 +521,10 @@ def table(records: list[dict], methods: list[str]) -> str:
     row("Dice per fragment, real fracture CTs (mean; min)", "0.87-0.95 (clinical)", "", ">= 0.93",
         lambda m: (f"{np.mean(fragments(m, True, 'dice')):.3f}; {np.min(fragments(m, True, 'dice')):.3f}"
                    if pick(m, True) else "-"))
-    masked = [f["dice"] for r in records if r["method"] == "cmf, masked-CT options" for f in r["fragments"].values()]
-    if masked:
-        rows.append(f"| ... real CTs, CMF with {MASKED_CT_OPTIONS} | | | >= 0.93 | "
-                    f"{np.mean(masked):.3f}; {np.min(masked):.3f} |" + " |" * (len(methods) - 1))
+    rim = [f["dice"] for r in records if r["method"] == "cmf, annotators' rim" for f in r["fragments"].values()]
+    if rim:
+        rows.append(f"| ... real CTs, CMF with {ANNOTATION_OPTIONS} (the annotators' convention) | | | >= 0.93 | "
+                    f"{np.mean(rim):.3f}; {np.min(rim):.3f} |" + " |" * (len(methods) - 1))
     row("time per case, simulated: wall (CPU) s", "1.4 min", "", "<= 20 s",
         lambda m: f"{np.mean([r['wall_s'] for r in pick(m, False)]):.1f} ({np.mean([r['cpu_s'] for r in pick(m, False)]):.1f})"
         if pick(m, False) else "-")
@@ -567,10 +582,10 @@ def main(argv=None) -> int:
         for case in real_cases():
             variants = [(m, m, cmf_options if m == "cmf" else {}) for m in methods]
             if "cmf" in methods:
-                variants.append(("cmf, masked-CT options", "cmf", dict(cmf_options, **MASKED_CT_OPTIONS)))
+                variants.append(("cmf, annotators' rim", "cmf", dict(cmf_options, **ANNOTATION_OPTIONS)))
             for name, method, options in variants:
                 save = (Path(args.save) / f"{case['name'].replace(' ', '_')}_{name.split(',')[0]}"
-                        f"{'_masked' if ',' in name else ''}.nii.gz") if args.save else None
+                        f"{'_rim' if ',' in name else ''}.nii.gz") if args.save else None
                 record = run_case(case["ct"], case["labels"], case["seeds"], method, save, **options)
                 record.update(name=case["name"], real=True, fractured=case["fractured"], method=name)
                 records.append(record)
