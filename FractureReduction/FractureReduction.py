@@ -134,10 +134,11 @@ def plan_rows(fragments: list[dict], labels: sitk.Image) -> list[list[str]]:
     return rows
 
 
-def run_segmentation(ct: sitk.Image, seeds: dict, method: str = "cmf") -> sitk.Image:
-    """The fragments' label map: ``fracture_reduction.logic.segmentation.segment``, as the CLI."""
+def run_segmentation(ct: sitk.Image, seeds: dict, method: str = "cmf", rim_mm: float = 0.0) -> sitk.Image:
+    """The fragments' label map: ``fracture_reduction.logic.segmentation.segment``, as the CLI
+    (``rim_mm``: ``segment --rim``)."""
     from fracture_reduction.logic import segmentation
-    return segmentation.segment(ct, seeds, method).labels
+    return segmentation.segment(ct, seeds, method, **({"rim_mm": rim_mm} if rim_mm else {})).labels
 
 
 def run_planning(labels: sitk.Image, template_path, method: str = "adaptive") -> list[dict]:
@@ -197,6 +198,7 @@ if IN_SLICER:
         ctVolume: slicer.vtkMRMLScalarVolumeNode
         seeds: slicer.vtkMRMLMarkupsFiducialNode
         segmentationMethod: str = "cmf"
+        segmentationRimMm: float = 0.0
         templatePath: Path
         planMethod: str = "adaptive"
         view1Image: slicer.vtkMRMLScalarVolumeNode
@@ -328,7 +330,8 @@ class FractureReductionWidget(ScriptedLoadableModuleWidget, VTKObservationMixin)
         p = self._parameterNode
 
         def segment():
-            p.segmentation = self.logic.segment(p.ctVolume, [p.seeds], p.segmentationMethod, p.segmentation)
+            p.segmentation = self.logic.segment(p.ctVolume, [p.seeds], p.segmentationMethod, p.segmentation,
+                                                p.segmentationRimMm)
             return f"{p.segmentation.GetSegmentation().GetNumberOfSegments()} fragments"
         self._run("Segment", segment)
 
@@ -404,12 +407,12 @@ class FractureReductionLogic(ScriptedLoadableModuleLogic):
 
     # -- actions --
 
-    def segment(self, ctNode, markupsNodes, method: str = "cmf", segmentationNode=None):
+    def segment(self, ctNode, markupsNodes, method: str = "cmf", segmentationNode=None, rimMm: float = 0.0):
         """Segment the CT from the seeds; fills (or creates) a segmentation node, one segment per
-        fragment named "fragment N"."""
+        fragment named "fragment N" (``rimMm``: see :func:`run_segmentation`)."""
         from fracture_reduction.widgets.plan_view import fragment_colors
         ct = sitkUtils.PullVolumeFromSlicer(ctNode)
-        labels = run_segmentation(ct, seeds_from_control_points(self.controlPoints(markupsNodes)), method)
+        labels = run_segmentation(ct, seeds_from_control_points(self.controlPoints(markupsNodes)), method, rimMm)
         labelmapNode = sitkUtils.PushVolumeToSlicer(labels, None, "fragments", "vtkMRMLLabelMapVolumeNode")
         if segmentationNode is None:
             segmentationNode = slicer.mrmlScene.AddNewNodeByClass("vtkMRMLSegmentationNode", "Fragments")
