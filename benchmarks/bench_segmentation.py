@@ -47,7 +47,7 @@ REAL_CT_DIR = REPO.parent / "shared" / "data" / "pelvic-fracture-ct"
 
 # Hand-written notes of past runs, newest first; the report carries them below its table.
 NOTES = """
-## 2026-12-15, session 9: real CTs and the partial-volume rule (measured, not changed)
+## 2026-12-15, session 9: real CTs, the partial-volume rule, and the annotators' rim
 
 Where real CT 001 loses Dice (default options, the bench's seeds): its sacrum misses 82 mL (of 215) to
 background, median 92 HU (fatty marrow, bone probability ~0); but its innominates miss a 1-3 mm shell over
@@ -86,6 +86,10 @@ cases, whose labels hold the voxels at least half bone, it costs Dice (10 cases,
 | 3 mm (the table's "annotators' convention" row) | 0.764, 0.943, 0.987, 0.914 | 0.942, 0.996, 0.996, 0.985, 0.998 | 0.947; 0.764 |
 
 What is left on the real CTs is 001's fatty sacral marrow (0.76) and its right innominate (0.91).
+
+The table at the top is this session's re-run (same cache v3, same seeds): every accuracy figure is
+session 8's to the last digit; its times ran beside the leave-one-out study and the template bench
+(load 3.3-4.0): 15.8 s wall (17.8 CPU) per case, against 11.0 (15.0) on the idle machine in session 8.
 
 ## 2026-12-15, session 8: clicks along contacts, and vacated gaps filled with soft tissue
 
