@@ -111,7 +111,11 @@ None is a clear gain, so step 1 is unchanged. Nor did a polish of each view's ge
 correlation (GC, which weighs edge strength, so edge positions, where GO weighs only orientation; CMA-ES
 from the GO solution, population 12, 30 generations, 0.5 mm / 0.5 deg) on cases 0-2: 0.36 -> 0.35 mm mean
 reprojection over the 6 views, three better and three worse. GC at the true geometry beats GC at the GO
-solution in 7 of 12 views (cases 0-5), NCC of the high-passed image in 3 of 12.
+solution in 7 of 12 views (cases 0-5), NCC of the high-passed image in 3 of 12. The search does add
+some noise: two CMA-ES seeds give geometries whose errors correlate 0.7-0.8 across the 60 views of cases
+0-29 in the detector plane but only 0.2-0.4 in depth; a 4x larger final geometry search (population 24,
+60 generations) takes the mean reprojection from 0.50 to 0.45 mm (source 3.1 -> 2.9 mm), for about 4x
+the final level's geometry time, which the 10 s budget does not have.
 
 A calibrated or tracked C-arm (new: `RegistrationSettings.known_geometry`, `register --known-geometry`)
 skips step 1 and only scores the reference bones at the given geometry for the reliability flag. The 40
