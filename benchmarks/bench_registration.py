@@ -104,8 +104,8 @@ The geometry step's own error (first 30 cases, 60 views): 0.50 mm mean reproject
 0.20 deg out of plane, source 3.1 mm from the truth. It is the objective, not the search: at the 2x level
 GO at the solved geometry beats GO at the true one in 19 of the 20 views of cases 0-9 (e.g. case 1 AP
 0.4269 against 0.4190). Variants of the geometry step on cases 0-11 (24 views; mean reprojection mm):
-default 0.60; fixed image not high-passed 0.43 (0.51 with another CMA-ES seed, against 0.51 for the
-default with that seed, so within the search's noise); high-pass 20 / 40 mm 0.57 / 0.41; mask percentile
+default 0.60; fixed image not high-passed 0.43 (on cases 0-29 0.43 against the default's 0.50, but with
+another CMA-ES seed 0.98 against 0.51: a few views fail); high-pass 20 / 40 mm 0.57 / 0.41; mask percentile
 0 / 25 / 75: 0.60 / 0.54 / 0.62; the moved fragments' true footprints also left out of the mask 0.57.
 None is a clear gain, so step 1 is unchanged. Nor did a polish of each view's geometry by gradient
 correlation (GC, which weighs edge strength, so edge positions, where GO weighs only orientation; CMA-ES
