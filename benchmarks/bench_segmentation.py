@@ -86,6 +86,11 @@ cases, whose labels hold the voxels at least half bone, it costs Dice (10 cases,
 | 3 mm (the table's "annotators' convention" row) | 0.764, 0.943, 0.987, 0.914 | 0.942, 0.996, 0.996, 0.985, 0.998 | 0.947; 0.764 |
 
 What is left on the real CTs is 001's fatty sacral marrow (0.76) and its right innominate (0.91).
+Measured and not adopted (a dev monkeypatch of `fill_cavities`): fatty marrow taken in as the background
+voxels that one label brackets within 30 mm along two of the three axes. Real CTs 0.914 -> 0.922 (with
+the 3 mm rim 0.947 -> 0.951, min 0.764 -> 0.787: 001's sacrum 0.76 -> 0.79), simulated 10 cases 0.958 ->
+0.955 (HD95 2.4 -> 2.5 mm): too little for a new default. Along all three axes (15 or 30 mm) it left
+001's sacrum where it was (0.72-0.74): the missed marrow is not bracketed by cortex.
 
 The table at the top is this session's re-run (same cache v3, same seeds): every accuracy figure is
 session 8's to the last digit; its times ran beside the leave-one-out study and the template bench
