@@ -48,6 +48,9 @@ separated inside that bone alone, under the window that stops at the trabecular 
 geodesic the dearest local cost of its fine voxels, as a 1 mm joint gap, or the ridge where a
 dislocated pubis presses on the other, nearly vanishes in a 2 mm block mean. It is off: it helps the
 simulated cases but lost real CT 001's sacrum and right innominate (benchmarks/results/segmentation.md).
+Option ``rim_mm`` (:func:`grow_rim`) then lets each label take the bone-like partial-volume rim it
+alone reaches, the convention of clinical annotations; off, as the simulator's labels hold the
+voxels at least half bone.
 
 It is solved coarse to fine, on narrow bands, in physical units (spacing, origin and direction of the
 CT honoured): on a grid of about 2 mm wherever labels compete (a fragment wherever its front arrives, or

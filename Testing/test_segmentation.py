@@ -122,7 +122,6 @@ def test_keep_seeded_components_gives_orphans_to_the_fragment_they_touch():
     assert np.all(out[1:4, 1:4, 0:3] == 11)
 
 
-
 def test_grow_rim_takes_a_free_surface_rim_but_not_a_gap_between_labels():
     labels = np.zeros((7, 7, 20), np.uint8)
     labels[2:5, 2:5, 2:8] = 1
@@ -139,6 +138,7 @@ def test_grow_rim_takes_a_free_surface_rim_but_not_a_gap_between_labels():
     bone_like[3, 3, 16:19] = True        # a bone-like line leading away from 2: taken up to the reach only
     out = seg.grow_rim(labels.copy(), bone_like, (1.0, 1.0, 1.0), 2.0)
     assert out[3, 3, 17] == 2 and out[3, 3, 18] == 0 and out[3, 3, 19] == 0
+
 
 # --- bad input ----------------------------------------------------------------------------------
 

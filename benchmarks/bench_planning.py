@@ -122,16 +122,15 @@ def run_case(atlas_dir: Path, atlas: dict, subject: int, category: str, spacing:
     return record
 
 
-def information_floor(category: str, params: AtlasParameters = AtlasParameters(), draws: int = 100_000,
-                      seed: int = 0) -> tuple[float, float]:
+def information_floor(category: str, reference, params: AtlasParameters = AtlasParameters(),
+                      draws: int = 100_000, seed: int = 0) -> tuple[float, float]:
     """A lower bound (mm at the bone centroid, deg) on any planner's mean error for the dislocated
     innominates of ``category`` on the built-in atlas: the mean effect of the generator's rotations that
     nothing in a case observes (:func:`atlas.draw_poses`), drawn on the reference pelvis. Each
     innominate's own turn about its sacroiliac-symphysis axis moves neither joint; with both innominates
     dislocated, the sacrum's nod against them (about the left-right axis through the sacroiliac joints;
     the innominates' shared nod adds to it) moves no joint either. The free motions and the random joint
-    gaps are left out, so the true floor is higher."""
-    reference = prepare_reference()
+    gaps are left out, so the true floor is higher. ``reference``: :func:`atlas.prepare_reference`."""
     joints, rng = reference.joint_centers, np.random.default_rng(seed)
     center = 0.5 * (joints["left_sacroiliac"] + joints["right_sacroiliac"])
     bones = ((3, "left_sacroiliac"), (2, "right_sacroiliac")) if category == "bilateral-2" else ((2, "right_sacroiliac"),)
@@ -173,6 +172,7 @@ def report(records: list[dict], meta: dict, detection: list[dict]) -> str:
              "mirror deg | mirror within 5 | study adaptive | study mirror | goal (adaptive) | floor of this atlas |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     checks = []
+    reference = prepare_reference()
     for category in CATEGORIES:
         cases = [r for r in records if r["category"] == category]
         if not cases:
@@ -182,7 +182,7 @@ def report(records: list[dict], meta: dict, detection: list[dict]) -> str:
         mirror = summary(mirror_rows) if mirror_rows else None
         study = STUDY[category]
         goal = GOALS[category]
-        floor = information_floor(category)
+        floor = information_floor(category, reference)
         cells = [category, str(len(cases)), str(adaptive["n"]),
                  f"{adaptive['mm'][0]:.2f} +- {adaptive['mm'][1]:.2f}",
                  f"{adaptive['deg'][0]:.2f} +- {adaptive['deg'][1]:.2f}", f"{adaptive['within_5']:.0f} %"]
