@@ -22,6 +22,12 @@ Resolution: a splatted DRR is only as fine as its samples; its gradients show th
 (ripple) unless both images are smoothed by about half the projected sample spacing
 (:func:`smoothing_px`). That smoothing is what makes GO peak at the true pose.
 
+Partial volume: a label map holds the voxels at least half bone, but the X-ray also sees the bone in
+the voxels just outside. The reference bones, which have not moved since the CT, are therefore
+sampled with that rim (:func:`sample_body` ``rim``): without it their DRR's edges sit inside the
+image's, and the C-arm geometry solved from them was off by 0.56 mm mean reprojection instead of 0.33
+(benchmark notes). The moved fragments are sampled without it, which measured better.
+
 Gradient orientation (after De Silva et al. 2016): with Gaussian-derivative gradients g_F of the
 fluoroscopy image and g_M of the DRR of the optimised bodies (same sigma), a pixel of the mask counts when |g_M| > t_M and
 contributes cos(2 angle) between g_F and g_M: +1 for parallel or anti-parallel edges, 0 on average for
@@ -137,27 +143,38 @@ class Body:
 
 
 def sample_body(labels: sitk.Image, values, spacing_mm: float, ct: sitk.Image | None = None,
-                label: int | None = None, within: tuple | None = None) -> Body:
+                label: int | None = None, within: tuple | None = None, rim: bool = False) -> Body:
     """Samples of the union of label ``values``: voxel blocks of about ``spacing_mm`` each become one
     point at the block's density-weighted mean position, weighted by its attenuation x volume (the
     CT's attenuation above soft tissue inside the body, or a constant bone value without a CT). The
     mean position (not the block centre) keeps a partly filled block's point where its voxels are.
+    ``rim`` (with a CT): the body also takes its partial-volume rim, which a label map of voxels at
+    least half bone leaves out but an X-ray sees: the unlabelled voxels that share a face with it and
+    with no other label, weighted by their own attenuation above soft tissue (none below). For bones
+    that have not moved since the CT: without it their DRR's edges sit inside the image's, which
+    biased the C-arm geometry (benchmark notes).
     ``within``: (k, j, i) slices known to hold every voxel of ``values`` (only they are searched)."""
-    within = within or (slice(None),) * 3
-    inside = np.isin(sitk.GetArrayViewFromImage(labels)[within], list(values))
+    array = sitk.GetArrayViewFromImage(labels)
+    within = tuple(slice(max(w.indices(n)[0] - 1, 0), min(w.indices(n)[1] + 1, n))  # one voxel more: the rim
+                   for w, n in zip(within or (slice(None),) * 3, array.shape))
+    inside = np.isin(array[within], list(values))
     if not inside.any():
         raise InputError(f"label(s) {sorted(values)}: no voxels in the label map")
-    box = bounding_box(inside)
-    inside = inside[box]
-    box = tuple(slice(w.indices(n)[0] + b.start, w.indices(n)[0] + b.stop)
-                for w, b, n in zip(within, box, labels.GetSize()[::-1]))
+    shell = np.zeros_like(inside)
+    if rim and ct is not None:  # a cleft voxel next to another label holds both bones' partial volumes: neither's rim
+        others = (array[within] != 0) & ~inside
+        shell = ndimage.binary_dilation(inside) & (array[within] == 0) & ~ndimage.binary_dilation(others)
+    box = bounding_box(inside | shell)
+    inside, shell = inside[box], shell[box]
+    box = tuple(slice(w.start + b.start, w.start + b.stop) for w, b in zip(within, box))
     if ct is not None:
         contrast = hu_to_attenuation(sitk.GetArrayViewFromImage(ct)[box]) - hu_to_attenuation(0.0)
-        density = np.where(inside, np.maximum(contrast, 0.1 * BONE_ATTENUATION), 0.0)
+        density = np.where(inside, np.maximum(contrast, 0.1 * BONE_ATTENUATION), np.where(shell, contrast, 0.0))
     else:
         density = inside * BONE_ATTENUATION
-    index = np.argwhere(inside)
-    weight = density[inside].astype(np.float64)
+    taken = inside | (shell & (density > 0))
+    index = np.argwhere(taken)
+    weight = density[taken].astype(np.float64)
     factors = np.array([max(1, int(round(spacing_mm / s))) for s in labels.GetSpacing()][::-1])  # (k, j, i)
     blocks = index // factors
     extent = blocks.max(axis=0) + 1
@@ -175,21 +192,22 @@ def sample_body(labels: sitk.Image, values, spacing_mm: float, ct: sitk.Image | 
 
 class Sampler:
     """:func:`sample_body` of one label map (and CT) with memory: several steps sample the same bodies
-    at the same spacing. ``sampler(values, spacing_mm, label=None, weighted=True)``."""
+    at the same spacing. ``sampler(values, spacing_mm, label=None, weighted=True, rim=False)``."""
 
     def __init__(self, labels: sitk.Image, ct: sitk.Image | None = None):
         self.labels, self.ct, self.cache = labels, ct, {}
         # each label's bounding box, found in one pass, so a body is looked for only where it is
         self.boxes = dict(enumerate(ndimage.find_objects(sitk.GetArrayViewFromImage(labels)), start=1))
 
-    def __call__(self, values, spacing_mm: float, label: int | None = None, weighted: bool = True) -> Body:
-        key = (tuple(sorted(values)), float(spacing_mm), label, weighted)
+    def __call__(self, values, spacing_mm: float, label: int | None = None, weighted: bool = True,
+                 rim: bool = False) -> Body:
+        key = (tuple(sorted(values)), float(spacing_mm), label, weighted, rim)
         if key not in self.cache:
             boxes = [self.boxes[v] for v in values if self.boxes.get(v) is not None]
             within = tuple(slice(min(b[a].start for b in boxes), max(b[a].stop for b in boxes))
                            for a in range(3)) if boxes else None
             self.cache[key] = sample_body(self.labels, values, spacing_mm, self.ct if weighted else None, label,
-                                          within)
+                                          within, rim)
         return self.cache[key]
 
 
@@ -642,7 +660,7 @@ def _full_resolution(coarse: CArmGeometry, factor: int) -> CArmGeometry:
 def _reference_views(sample: Sampler, views, geometries, level: Level, settings, reference, moving) -> tuple:
     """The reference bodies sampled for ``level``, and every view prepared for them at ``geometries``
     (the pixels around the moving fragments, where the CT has them, left out of the masks)."""
-    body = [sample(reference, level.sample_mm)]
+    body = [sample(reference, level.sample_mm, rim=True)]
     hidden = [sample(moving, max(level.sample_mm, 3.0), weighted=False)] if moving else []
     return body, [_require(prepare_view(image, geometries[k], level, settings, body, np.eye(4)[None], hidden=hidden),
                            k, reference) for k, (image, _) in enumerate(views)]
@@ -718,7 +736,7 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
         bound = (settings.max_translation_mm, settings.max_rotation_deg)
         for number, level in enumerate(settings.levels):
             bodies = [sample([v], level.sample_mm, v) for v in moving]
-            still = [sample(reference, level.sample_mm)]
+            still = [sample(reference, level.sample_mm, rim=True)]
             seed = settings.seed + 1000 + 10 * number
             if number < settings.joint_levels:
                 with timer.stage(f"bodies jointly, {level.downsample}x"):
@@ -777,7 +795,7 @@ def _moved(body: Body, pose: np.ndarray) -> Body:
 def _others(sample: Sampler, reference, moving, poses: dict, label: int, spacing_mm: float) -> list[Body]:
     """Every body but moving fragment ``label`` where it stands, sampled at ``spacing_mm``: the reference
     bones at their CT pose, the other moving fragments moved by ``poses`` {label: 4x4}."""
-    return [sample(reference, spacing_mm)] + [_moved(sample([v], spacing_mm, v), poses[v]) for v in moving
+    return [sample(reference, spacing_mm, rim=True)] + [_moved(sample([v], spacing_mm, v), poses[v]) for v in moving
                                               if v != label]
 
 

@@ -112,6 +112,37 @@ def test_samples_sit_at_the_voxels_mean_position(phantom):
     assert coarse.weights.sum() == pytest.approx(fine.weights.sum(), rel=1e-5)
 
 
+def test_body_takes_its_partial_volume_rim_from_the_ct(phantom):
+    from scipy import ndimage
+    ct, labels = phantom
+    label_array = sitk.GetArrayFromImage(labels)
+    one = label_array == 1
+    rim = ndimage.binary_dilation(one) & ~one  # the voxels sharing a face with label 1
+    values = sitk.GetArrayFromImage(ct)
+    values[rim] = 350.0  # half bone, as a partial-volume voxel just outside the label
+    rimmed = sitk.GetImageFromArray(values)
+    rimmed.CopyInformation(ct)
+    plain, body = reg.sample_body(labels, [1], 1.5, ct), reg.sample_body(labels, [1], 1.5, rimmed, rim=True)
+    contrast = hu_to_attenuation(350.0) - hu_to_attenuation(0.0)
+    assert body.weights.sum() - plain.weights.sum() == pytest.approx(contrast * rim.sum() * 1.5 ** 3, rel=1e-4)
+    # another label's voxels are its own, and a cleft voxel touching both labels is neither's rim
+    other = rim & (np.arange(rim.shape[2]) < 30)
+    label_array[other] = 2
+    relabelled = sitk.GetImageFromArray(label_array)
+    relabelled.CopyInformation(labels)
+    shared = reg.sample_body(relabelled, [1], 1.5, rimmed, rim=True)
+    own_rim = rim & ~ndimage.binary_dilation(other)
+    assert 0 < own_rim.sum() < (rim & ~other).sum()
+    assert shared.weights.sum() - plain.weights.sum() == pytest.approx(contrast * own_rim.sum() * 1.5 ** 3, rel=1e-4)
+    # only when asked for; tissue below water's attenuation adds nothing; a binary DRR has no rim
+    assert reg.sample_body(labels, [1], 1.5, rimmed).weights.sum() == pytest.approx(plain.weights.sum(), rel=1e-6)
+    values[rim] = -100.0
+    fat = sitk.GetImageFromArray(values)
+    fat.CopyInformation(ct)
+    assert reg.sample_body(labels, [1], 1.5, fat, rim=True).weights.sum() == pytest.approx(plain.weights.sum(), rel=1e-6)
+    assert len(reg.sample_body(labels, [1], 1.5, rim=True).points) == one.sum()
+
+
 def test_sampler_searches_label_boxes_only_and_samples_the_same(phantom):
     ct, labels = phantom
     sampler = reg.Sampler(labels, ct)
