@@ -154,6 +154,13 @@ def sample_body(labels: sitk.Image, values, spacing_mm: float, ct: sitk.Image | 
     that have not moved since the CT: without it their DRR's edges sit inside the image's, which
     biased the C-arm geometry (benchmark notes).
     ``within``: (k, j, i) slices known to hold every voxel of ``values`` (only they are searched)."""
+    index, density = body_voxels(labels, values, ct, within, rim)
+    return block_samples(labels, index, density, spacing_mm, label if label is not None else min(values))
+
+
+def body_voxels(labels: sitk.Image, values, ct: sitk.Image | None = None, within: tuple | None = None,
+                rim: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """The voxels :func:`sample_body` samples: their (k, j, i) indices (N, 3) and densities (N,)."""
     array = sitk.GetArrayViewFromImage(labels)
     within = tuple(slice(max(w.indices(n)[0] - 1, 0), min(w.indices(n)[1] + 1, n))  # one voxel more: the rim
                    for w, n in zip(within or (slice(None),) * 3, array.shape))
@@ -173,41 +180,50 @@ def sample_body(labels: sitk.Image, values, spacing_mm: float, ct: sitk.Image | 
     else:
         density = inside * BONE_ATTENUATION
     taken = inside | (shell & (density > 0))
-    index = np.argwhere(taken)
-    weight = density[taken].astype(np.float64)
+    return np.argwhere(taken) + [s.start for s in box], density[taken].astype(np.float64)
+
+
+def block_samples(labels: sitk.Image, index: np.ndarray, density: np.ndarray, spacing_mm: float,
+                  label: int) -> Body:
+    """The :class:`Body` of voxels ``index`` (N, 3) (k, j, i) of ``labels``' grid with ``density`` (N,),
+    one sample per block of about ``spacing_mm`` (:func:`sample_body`)."""
     factors = np.array([max(1, int(round(spacing_mm / s))) for s in labels.GetSpacing()][::-1])  # (k, j, i)
-    blocks = index // factors
+    blocks = (index - index.min(axis=0)) // factors
     extent = blocks.max(axis=0) + 1
     key = (blocks[:, 0] * extent[1] + blocks[:, 1]) * extent[2] + blocks[:, 2]
     _, block = np.unique(key, return_inverse=True)
-    total = np.bincount(block, weight)
-    mean_kji = np.stack([np.bincount(block, weight * index[:, a]) for a in range(3)], axis=1) / total[:, None]
-    mean_kji += [s.start for s in box]
+    total = np.bincount(block, density)
+    mean_kji = np.stack([np.bincount(block, density * index[:, a]) for a in range(3)], axis=1) / total[:, None]
     points = apply_transform(index_to_physical_matrix(labels), mean_kji[:, ::-1])
     weights = total * np.prod(labels.GetSpacing())
     centroid = np.average(points, axis=0, weights=weights)
-    return Body(label if label is not None else min(values), points.astype(np.float32),
-                weights.astype(np.float32), centroid, float(np.max(factors * np.array(labels.GetSpacing()[::-1]))))
+    return Body(label, points.astype(np.float32), weights.astype(np.float32), centroid,
+                float(np.max(factors * np.array(labels.GetSpacing()[::-1]))))
 
 
 class Sampler:
     """:func:`sample_body` of one label map (and CT) with memory: several steps sample the same bodies
-    at the same spacing. ``sampler(values, spacing_mm, label=None, weighted=True, rim=False)``."""
+    at the same spacing, and the same bodies at several spacings (their voxels are found once).
+    ``sampler(values, spacing_mm, label=None, weighted=True, rim=False)``."""
 
     def __init__(self, labels: sitk.Image, ct: sitk.Image | None = None):
-        self.labels, self.ct, self.cache = labels, ct, {}
+        self.labels, self.ct, self.cache, self.voxels = labels, ct, {}, {}
         # each label's bounding box, found in one pass, so a body is looked for only where it is
         self.boxes = dict(enumerate(ndimage.find_objects(sitk.GetArrayViewFromImage(labels)), start=1))
 
     def __call__(self, values, spacing_mm: float, label: int | None = None, weighted: bool = True,
                  rim: bool = False) -> Body:
-        key = (tuple(sorted(values)), float(spacing_mm), label, weighted, rim)
+        values = tuple(sorted(values))
+        key = (values, float(spacing_mm), label, weighted, rim)
         if key not in self.cache:
-            boxes = [self.boxes[v] for v in values if self.boxes.get(v) is not None]
-            within = tuple(slice(min(b[a].start for b in boxes), max(b[a].stop for b in boxes))
-                           for a in range(3)) if boxes else None
-            self.cache[key] = sample_body(self.labels, values, spacing_mm, self.ct if weighted else None, label,
-                                          within, rim)
+            if (values, weighted, rim) not in self.voxels:
+                boxes = [self.boxes[v] for v in values if self.boxes.get(v) is not None]
+                within = tuple(slice(min(b[a].start for b in boxes), max(b[a].stop for b in boxes))
+                               for a in range(3)) if boxes else None
+                self.voxels[values, weighted, rim] = body_voxels(self.labels, values, self.ct if weighted else None,
+                                                                 within, rim)
+            self.cache[key] = block_samples(self.labels, *self.voxels[values, weighted, rim], spacing_mm,
+                                            label if label is not None else min(values))
         return self.cache[key]
 
 

@@ -89,6 +89,62 @@ def run_case(folder: Path, settings: RegistrationSettings, names=("ap", "inlet")
 
 
 NOTES = """
+## Session 10: the reference bones' partial-volume rim
+
+The bias that session 9 found in the geometry step (GO preferring a wrong geometry) came from the DRR's
+model of the reference bones. A label map of voxels at least half bone leaves out the partial-volume rim
+that the X-ray sees, so the DRR's edges sat inside the image's. The reference bones (which have not moved
+since the CT) are now sampled with that rim: `sample_body(..., rim=True)` takes the unlabelled voxels that
+share a face with the body and touch no other label, weighted by their own attenuation above soft tissue
+(none below). The moved fragments are sampled as before. Idle machine, 2 cores.
+
+Geometry step alone, cases 0-19, two CMA-ES seeds each (80 view solves), reprojection of the fragment
+centroids at the detector:
+
+| reference bones | mean mm | median mm | 90th percentile mm |
+|---|---|---|---|
+| labels only (before) | 0.561 | 0.395 | 1.105 |
+| with their rim | 0.328 | 0.236 | 0.556 |
+
+The remaining large errors are search failures: the same view solved with the other seed errs 0.19-0.55
+mm (case 2 AP 1.47, case 8 AP 2.08, case 15 inlet 1.59 mm), and GO at the end ranks the two seeds
+correctly in all three.
+
+Where the rim goes (cases 0-15, 40 dislocated fragments, mean mm / deg):
+
+| rim on | known geometry | solved geometry (its reprojection mm) |
+|---|---|---|
+| no body (before) | 0.27 / 0.38 | 0.76 / 0.65 (0.54) |
+| every body | 0.59 / 0.74 (case 5 fails) | 0.74 / 0.61 (0.36) |
+| every body, cleft voxels next to another label left out | 0.42 / 0.44 | |
+| the reference bones only (adopted) | as before | 0.65 / 0.57 (0.41) |
+
+A moved fragment's rim in these simulated images is not its CT rim: the simulator pastes a fragment with a
+soft-edged mask, and its fracture surfaces carry the neighbour's bone. Whether a real moved fragment
+wants its rim is open; it is not sampled with one.
+
+The 40 cases (table above, against the same cases before; the before row was re-timed this session on the
+same machine, with identical errors):
+
+| | mean mm / deg | median mm / deg | >= 50 mL deg | < 50 mL deg | success | geometry mm | wall s |
+|---|---|---|---|---|---|---|---|
+| labels only (session 8) | 0.89 / 0.72 | 0.65 / 0.48 | 0.41 | 1.24 | 98% | 0.53 | 9.33 |
+| reference rim as samples of their own (adopted; table above) | 0.72 / 0.71 | 0.45 / 0.35 | 0.33 | 1.32 | 98% | 0.36 | 9.08 |
+| the same, before the voxels were found once per body | 0.70 / 0.67 | 0.44 / 0.41 | 0.36 | 1.17 | 99% | 0.36 | 10.71 |
+| reference rim merged into the neighbouring body voxel's sample (no new samples) | 0.75 / 0.73 | 0.53 / 0.49 | 0.41 | 1.26 | 99% | 0.47 | 10.43 |
+
+The rim adds 14% samples to the reference bones at 1 mm (an interleaved A/B on 6 cases: +0.8 s wall, +1.2
+CPU s). The `Sampler` now finds a body's voxels once and blocks them per spacing, which pays for it. The
+second and third rows differ only in how the rim's voxels fall into the 2 and 3 mm blocks: that spread
+(0.67-0.71 deg mean) is the run-to-run noise of the small fragments.
+
+Measured and not adopted, on the small-fragment rotation (known geometry, case 0, fragment 22 of 27 mL,
+0.70 deg): a fifth level at full resolution 0.71 deg; the case re-simulated without photon noise 0.66 deg;
+GO smoothing of 1.0 (not 0.5) projected sample spacings 0.53 deg, but on cases 0-5 with the geometry
+solved 0.65 / 0.58 -> 1.76 / 1.59 (geometry 0.40 -> 0.74 mm); 0.3 spacings 2.6 deg. At the truth GO is
+lower than at the solution, so more search would not help: the small fragments' rotation about the
+left-right axis (in both detector planes) is what the two views see least.
+
 ## Session 9: where the error comes from, and a calibrated C-arm
 
 The geometry step is half of the error. The first 20 cases (50 dislocated fragments) registered twice,
