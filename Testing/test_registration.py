@@ -7,6 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import SimpleITK as sitk
+from scipy import ndimage
 
 from fracture_reduction.logic import io
 from fracture_reduction.logic import registration as reg
@@ -113,7 +114,6 @@ def test_samples_sit_at_the_voxels_mean_position(phantom):
 
 
 def test_body_takes_its_partial_volume_rim_from_the_ct(phantom):
-    from scipy import ndimage
     ct, labels = phantom
     label_array = sitk.GetArrayFromImage(labels)
     one = label_array == 1
@@ -147,9 +147,11 @@ def test_sampler_searches_label_boxes_only_and_samples_the_same(phantom):
     ct, labels = phantom
     sampler = reg.Sampler(labels, ct)
     for values, label in (([1], 1), ([2], 2), ([1, 2], None)):
-        whole, boxed = reg.sample_body(labels, values, 3.0, ct, label), sampler(values, 3.0, label)
-        np.testing.assert_array_equal(boxed.points, whole.points)
-        np.testing.assert_array_equal(boxed.weights, whole.weights)
+        for spacing, rim in ((3.0, False), (1.5, False), (3.0, True)):  # a body's voxels are found once
+            whole = reg.sample_body(labels, values, spacing, ct, label, rim=rim)
+            boxed = sampler(values, spacing, label, rim=rim)
+            np.testing.assert_array_equal(boxed.points, whole.points)
+            np.testing.assert_array_equal(boxed.weights, whole.weights)
     with pytest.raises(InputError, match="no voxels"):
         sampler([7], 3.0)
 
