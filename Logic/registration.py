@@ -3,9 +3,10 @@
 Source study section 3.3, Eqs. (9a-b):
 1. geometry (9a): each view's C-arm pose is solved with the reference (undislocated) bodies, which stay
    where the preoperative CT has them: per pyramid level a rigid motion of the C-arm (the bodies' best
-   rigid motion, inverted), optionally followed by a 9-DoF refinement (source position, detector
-   position, detector rotation: :meth:`CArmGeometry.perturbed`). The pixels around the fragments that
-   moved are left out of this step's mask;
+   rigid motion, inverted; the best by GO of ``geometry_starts`` searches, two at the 4x level),
+   optionally followed by a 9-DoF refinement (source position, detector position, detector rotation:
+   :meth:`CArmGeometry.perturbed`). The pixels around the fragments that moved are left out of this
+   step's mask;
 2. bodies (9b): the dislocated bodies' 6-DoF poses T_3D2D(n) (preoperative -> intraoperative) over all
    views: jointly in the first ``joint_levels`` levels (none by default), else each body on its own
    (largest first, the others held at their current poses as DRR background), since a small fragment
@@ -98,7 +99,9 @@ class Level:
 @dataclass(frozen=True)
 class RegistrationSettings:
     """All knobs of :func:`register` (module doc). The first geometry level searches with the C-arm
-    placement uncertainty (``geometry_sigma_*``) instead of the level's sigma; ``margin_mm`` bounds how
+    placement uncertainty (``geometry_sigma_*``) instead of the level's sigma; ``geometry_starts``: per
+    level, how many searches step 1 runs for each view (seeds apart, from the same start), keeping the
+    one of highest GO (levels beyond the tuple: one); ``margin_mm`` bounds how
     far a body may have moved from its starting pose (it sizes the fixed-image mask around the bodies'
     footprint); ``highpass_mm``: the fixed image
     loses its Gaussian blur of this scale (soft tissue's smooth ramps, e.g. the body outline, whose
@@ -115,6 +118,7 @@ class RegistrationSettings:
     levels: tuple = (Level(8, 3.0, 40, 4.0, 4.0, 20), Level(4, 2.0, 20, 1.0, 1.0, 20), Level(2, 1.0, 12, 0.5, 0.5, 30))
     geometry_sigma_mm: float = 8.0
     geometry_sigma_deg: float = 2.0
+    geometry_starts: tuple = (1, 2, 1)
     margin_mm: float = 15.0
     fixed_percentile: float = 50.0
     highpass_mm: float = 10.0
@@ -703,9 +707,12 @@ def solve_geometries(sample: Sampler, views, reference: list[int], moving: list[
             body, fixed_views = _reference_views(sample, views, geometries, level, settings, reference, moving)
             sigma = (settings.geometry_sigma_mm, settings.geometry_sigma_deg) if number == 0 else \
                 (level.sigma_mm, level.sigma_deg)
+            starts = settings.geometry_starts[number] if number < len(settings.geometry_starts) else 1
             for k, fixed in enumerate(fixed_views):
-                pose, after, before = solve_rigid([fixed], body, identity, level, settings, *sigma,
-                                                  settings.seed + 10 * k + number)
+                # several searches from the same start, the best by GO kept: a search can settle in a wrong basin
+                pose, after, before = max((solve_rigid([fixed], body, identity, level, settings, *sigma,
+                                                       settings.seed + 10 * k + number + 1000 * start)
+                                           for start in range(starts)), key=lambda solved: solved[1])
                 # the bodies did not move: the C-arm did, by the inverse
                 geometries[k] = _full_resolution(fixed.geometry.moved(invert(pose[0])), level.downsample)
                 scores[f"geometry_{k}_{level.downsample}x"] = (before, after)

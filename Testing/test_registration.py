@@ -16,6 +16,7 @@ from fracture_reduction.logic.geometry import apply_transform, compose, invert, 
 from fracture_reduction.logic.projection import (CArmGeometry, fluoroscopy_image, hu_to_attenuation, line_integrals,
                                                  nominal_view, simulate_fluoroscopy)
 from fracture_reduction.logic.simulation.anatomy import reference_labels
+from fracture_reduction.logic.timing import StageTimer
 
 # Small and fast: 2 mm labels, a 160 x 160 detector of 1.92 mm, two pyramid levels, small populations.
 FAST = reg.RegistrationSettings(levels=(reg.Level(1, 4.0, 24, 4.0, 4.0, 25), reg.Level(1, 2.0, 20, 1.0, 1.0, 25)),
@@ -234,6 +235,22 @@ def test_geometry_step_recovers_the_c_arm_placement(scene, registered):
         after = np.linalg.norm(solved.project(points) - true.project(points), axis=1).mean() * true.pixel_size
         assert before > 8.0
         assert after < 3.0, (before, after)  # mm at the detector: about a pixel
+
+
+def test_geometry_search_keeps_the_best_of_several_starts(scene):
+    images = [sitk.GetArrayFromImage(sitk.ReadImage(path)) for path, _ in scene["views"]]
+    views = list(zip(images, [CArmGeometry.load(path) for _, path in scene["views"]]))
+    one_level = replace(FAST, levels=FAST.levels[:1])
+
+    def final_go(settings):
+        scores = {}
+        reg.solve_geometries(reg.Sampler(scene["labels"]), views, [1, 11], [21], settings, StageTimer(), scores)
+        return [scores[f"geometry_{k}_1x"][1] for k in range(len(views))]
+
+    # the second start searches with the seed a single search of seed 1000 would use
+    first, second = final_go(one_level), final_go(replace(one_level, seed=1000))
+    assert first != second
+    np.testing.assert_allclose(final_go(replace(one_level, geometry_starts=(2,))), np.maximum(first, second))
 
 
 def test_known_pose_recovered(scene, registered):

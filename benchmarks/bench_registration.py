@@ -108,7 +108,10 @@ centroids at the detector:
 
 The remaining large errors are search failures: the same view solved with the other seed errs 0.19-0.55
 mm (case 2 AP 1.47, case 8 AP 2.08, case 15 inlet 1.59 mm), and GO at the end ranks the two seeds
-correctly in all three.
+correctly in all three. Two of them went astray at the 4x level, so step 1 now runs two searches per view
+there and keeps the one of higher GO (`geometry_starts=(1, 2, 1)`): 0.281 mm mean, median 0.224, 90th
+percentile 0.450 on the same 80 solves (case 2 AP 0.32, case 15 inlet 0.63, case 8 AP still 1.84 mm), for
+about 0.6 s per registration.
 
 Where the rim goes (cases 0-15, 40 dislocated fragments, mean mm / deg):
 
@@ -129,9 +132,10 @@ same machine, with identical errors):
 | | mean mm / deg | median mm / deg | >= 50 mL deg | < 50 mL deg | success | geometry mm | wall s |
 |---|---|---|---|---|---|---|---|
 | labels only (session 8) | 0.89 / 0.72 | 0.65 / 0.48 | 0.41 | 1.24 | 98% | 0.53 | 9.33 |
-| reference rim as samples of their own (adopted; table above) | 0.72 / 0.71 | 0.45 / 0.35 | 0.33 | 1.32 | 98% | 0.36 | 9.08 |
+| reference rim as samples of their own | 0.72 / 0.71 | 0.45 / 0.35 | 0.33 | 1.32 | 98% | 0.36 | 9.08 |
 | the same, before the voxels were found once per body | 0.70 / 0.67 | 0.44 / 0.41 | 0.36 | 1.17 | 99% | 0.36 | 10.71 |
 | reference rim merged into the neighbouring body voxel's sample (no new samples) | 0.75 / 0.73 | 0.53 / 0.49 | 0.41 | 1.26 | 99% | 0.47 | 10.43 |
+| reference rim, and two geometry searches at the 4x level (new default; table above) | 0.68 / 0.65 | 0.36 / 0.35 | 0.35 | 1.13 | 99% | 0.30 | 9.70 |
 
 The rim adds 14% samples to the reference bones at 1 mm (an interleaved A/B on 6 cases: +0.8 s wall, +1.2
 CPU s). The `Sampler` now finds a body's voxels once and blocks them per spacing, which pays for it. The
@@ -397,7 +401,7 @@ def table(results: list[dict], names, settings: RegistrationSettings, started: s
              + ", ground-truth labels, CT-weighted DRRs.", "",
              f"Settings: levels {[tuple(vars(l).values()) for l in settings.levels]} (downsample, sample mm, "
              f"population, sigma mm, sigma deg, max generations), geometry sigma {settings.geometry_sigma_mm} mm / "
-             f"{settings.geometry_sigma_deg} deg, 9-DoF refinement "
+             f"{settings.geometry_sigma_deg} deg, geometry searches per level {settings.geometry_starts}, 9-DoF refinement "
              f"{tuple(vars(settings.refine_geometry).values()) if settings.refine_geometry else 'off'}.", "",
              "Errors of the dislocated fragments (mean +- SD over fragments):", "",
              "| category | fragments | translation mm | rotation deg | median mm / deg | success (<5 mm, <5 deg) "
