@@ -24,10 +24,10 @@ Resolution: a splatted DRR is only as fine as its samples; its gradients show th
 (:func:`smoothing_px`). That smoothing is what makes GO peak at the true pose.
 
 Partial volume: a label map holds the voxels at least half bone, but the X-ray also sees the bone in
-the voxels just outside. The reference bones, which have not moved since the CT, are therefore
-sampled with that rim (:func:`sample_body` ``rim``): without it their DRR's edges sit inside the
-image's, and the C-arm geometry solved from them was off by 0.56 mm mean reprojection instead of 0.33
-(benchmark notes). The moved fragments are sampled without it, which measured better.
+the voxels just outside. Every body is therefore sampled with that rim (:func:`sample_body` ``rim``,
+the :class:`Sampler`'s default), a moved fragment as well as the bones that stayed: without it the
+DRR's edges sit inside the image's, and the C-arm geometry solved from the reference bones was off by
+0.56 mm mean reprojection instead of 0.33 (benchmark notes).
 
 Gradient orientation (after De Silva et al. 2016): with Gaussian-derivative gradients g_F of the
 fluoroscopy image and g_M of the DRR of the optimised bodies (same sigma), a pixel of the mask counts when |g_M| > t_M and
@@ -147,23 +147,22 @@ class Body:
 
 
 def sample_body(labels: sitk.Image, values, spacing_mm: float, ct: sitk.Image | None = None,
-                label: int | None = None, within: tuple | None = None, rim: bool = False) -> Body:
+                label: int | None = None, within: tuple | None = None, rim: bool = True) -> Body:
     """Samples of the union of label ``values``: voxel blocks of about ``spacing_mm`` each become one
     point at the block's density-weighted mean position, weighted by its attenuation x volume (the
     CT's attenuation above soft tissue inside the body, or a constant bone value without a CT). The
     mean position (not the block centre) keeps a partly filled block's point where its voxels are.
     ``rim`` (with a CT): the body also takes its partial-volume rim, which a label map of voxels at
     least half bone leaves out but an X-ray sees: the unlabelled voxels that share a face with it and
-    with no other label, weighted by their own attenuation above soft tissue (none below). For bones
-    that have not moved since the CT: without it their DRR's edges sit inside the image's, which
-    biased the C-arm geometry (benchmark notes).
+    with no other label, weighted by their own attenuation above soft tissue (none below). Without it
+    the DRR's edges sit inside the image's (module doc).
     ``within``: (k, j, i) slices known to hold every voxel of ``values`` (only they are searched)."""
     index, density = body_voxels(labels, values, ct, within, rim)
     return block_samples(labels, index, density, spacing_mm, label if label is not None else min(values))
 
 
 def body_voxels(labels: sitk.Image, values, ct: sitk.Image | None = None, within: tuple | None = None,
-                rim: bool = False) -> tuple[np.ndarray, np.ndarray]:
+                rim: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """The voxels :func:`sample_body` samples: their (k, j, i) indices (N, 3) and densities (N,)."""
     array = sitk.GetArrayViewFromImage(labels)
     within = tuple(slice(max(w.indices(n)[0] - 1, 0), min(w.indices(n)[1] + 1, n))  # one voxel more: the rim
@@ -171,20 +170,30 @@ def body_voxels(labels: sitk.Image, values, ct: sitk.Image | None = None, within
     inside = np.isin(array[within], list(values))
     if not inside.any():
         raise InputError(f"label(s) {sorted(values)}: no voxels in the label map")
-    shell = np.zeros_like(inside)
+    candidates = inside
     if rim and ct is not None:  # a cleft voxel next to another label holds both bones' partial volumes: neither's rim
-        others = (array[within] != 0) & ~inside
-        shell = ndimage.binary_dilation(inside) & (array[within] == 0) & ~ndimage.binary_dilation(others)
-    box = bounding_box(inside | shell)
-    inside, shell = inside[box], shell[box]
-    box = tuple(slice(w.start + b.start, w.start + b.stop) for w, b in zip(within, box))
-    if ct is not None:
-        contrast = hu_to_attenuation(sitk.GetArrayViewFromImage(ct)[box]) - hu_to_attenuation(0.0)
-        density = np.where(inside, np.maximum(contrast, 0.1 * BONE_ATTENUATION), np.where(shell, contrast, 0.0))
-    else:
-        density = inside * BONE_ATTENUATION
-    taken = inside | (shell & (density > 0))
-    return np.argwhere(taken) + [s.start for s in box], density[taken].astype(np.float64)
+        unlabelled = array[within] == 0
+        candidates = inside | (_face_dilation(inside) & unlabelled & ~_face_dilation(~unlabelled & ~inside))
+    index = np.argwhere(candidates)
+    if ct is None:
+        return index + [w.start for w in within], np.full(len(index), BONE_ATTENUATION)
+    # densities at the candidates only: the box around a whole pelvis holds millions of voxels
+    contrast = hu_to_attenuation(sitk.GetArrayViewFromImage(ct)[within][candidates]) - hu_to_attenuation(0.0)
+    own = inside[candidates]
+    density = np.where(own, np.maximum(contrast, 0.1 * BONE_ATTENUATION), contrast)
+    taken = own | (density > 0)
+    return index[taken] + [w.start for w in within], density[taken].astype(np.float64)
+
+
+def _face_dilation(mask: np.ndarray) -> np.ndarray:
+    """``mask`` grown by the six face neighbours (``ndimage.binary_dilation``'s default, by slicing)."""
+    grown = mask.copy()
+    for axis in range(mask.ndim):
+        ahead, behind = [slice(None)] * mask.ndim, [slice(None)] * mask.ndim
+        ahead[axis], behind[axis] = slice(1, None), slice(None, -1)
+        grown[tuple(ahead)] |= mask[tuple(behind)]
+        grown[tuple(behind)] |= mask[tuple(ahead)]
+    return grown
 
 
 def block_samples(labels: sitk.Image, index: np.ndarray, density: np.ndarray, spacing_mm: float,
@@ -208,7 +217,8 @@ def block_samples(labels: sitk.Image, index: np.ndarray, density: np.ndarray, sp
 class Sampler:
     """:func:`sample_body` of one label map (and CT) with memory: several steps sample the same bodies
     at the same spacing, and the same bodies at several spacings (their voxels are found once).
-    ``sampler(values, spacing_mm, label=None, weighted=True, rim=False)``."""
+    ``sampler(values, spacing_mm, label=None, weighted=True, rim=True)``: every body of a CT-weighted DRR
+    carries its rim, moved or not (the X-ray sees all of a bone)."""
 
     def __init__(self, labels: sitk.Image, ct: sitk.Image | None = None):
         self.labels, self.ct, self.cache, self.voxels = labels, ct, {}, {}
@@ -216,7 +226,7 @@ class Sampler:
         self.boxes = dict(enumerate(ndimage.find_objects(sitk.GetArrayViewFromImage(labels)), start=1))
 
     def __call__(self, values, spacing_mm: float, label: int | None = None, weighted: bool = True,
-                 rim: bool = False) -> Body:
+                 rim: bool = True) -> Body:
         values = tuple(sorted(values))
         key = (values, float(spacing_mm), label, weighted, rim)
         if key not in self.cache:
@@ -680,7 +690,7 @@ def _full_resolution(coarse: CArmGeometry, factor: int) -> CArmGeometry:
 def _reference_views(sample: Sampler, views, geometries, level: Level, settings, reference, moving) -> tuple:
     """The reference bodies sampled for ``level``, and every view prepared for them at ``geometries``
     (the pixels around the moving fragments, where the CT has them, left out of the masks)."""
-    body = [sample(reference, level.sample_mm, rim=True)]
+    body = [sample(reference, level.sample_mm)]
     hidden = [sample(moving, max(level.sample_mm, 3.0), weighted=False)] if moving else []
     return body, [_require(prepare_view(image, geometries[k], level, settings, body, np.eye(4)[None], hidden=hidden),
                            k, reference) for k, (image, _) in enumerate(views)]
@@ -759,7 +769,7 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
         bound = (settings.max_translation_mm, settings.max_rotation_deg)
         for number, level in enumerate(settings.levels):
             bodies = [sample([v], level.sample_mm, v) for v in moving]
-            still = [sample(reference, level.sample_mm, rim=True)]
+            still = [sample(reference, level.sample_mm)]
             seed = settings.seed + 1000 + 10 * number
             if number < settings.joint_levels:
                 with timer.stage(f"bodies jointly, {level.downsample}x"):
@@ -818,7 +828,7 @@ def _moved(body: Body, pose: np.ndarray) -> Body:
 def _others(sample: Sampler, reference, moving, poses: dict, label: int, spacing_mm: float) -> list[Body]:
     """Every body but moving fragment ``label`` where it stands, sampled at ``spacing_mm``: the reference
     bones at their CT pose, the other moving fragments moved by ``poses`` {label: 4x4}."""
-    return [sample(reference, spacing_mm, rim=True)] + [_moved(sample([v], spacing_mm, v), poses[v]) for v in moving
+    return [sample(reference, spacing_mm)] + [_moved(sample([v], spacing_mm, v), poses[v]) for v in moving
                                               if v != label]
 
 

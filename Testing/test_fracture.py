@@ -190,6 +190,30 @@ def test_a_gap_beside_a_still_bone_is_filled_with_tissue_not_its_blur():
     assert np.all(np.abs(scene[vacated] - 40) <= 1)
 
 
+def test_a_moved_fragment_carries_its_partial_volume_rim():
+    # tissue at 40 HU; a fragment block at 800 HU whose face-neighbours are half bone (420 HU), and a
+    # still bone block one voxel away across a cleft at x = 20
+    values = np.full((30, 30, 60), 40.0, np.float32)
+    fragment = np.zeros(values.shape, bool)
+    fragment[10:20, 5:15, 10:20] = True
+    rim = ndimage.binary_dilation(fragment) & ~fragment
+    still = np.zeros(values.shape, bool)
+    still[10:20, 5:15, 21:30] = True
+    values[rim], values[fragment], values[still] = 420.0, 800.0, 800.0
+    cleft = rim & ndimage.binary_dilation(still)
+    image = sitk.Image([60, 30, 30], sitk.sitkInt16)
+    shift = np.eye(4)
+    shift[1, 3] = 12.0  # whole voxels along y: resampling moves values exactly
+    scene = fracture.compose_scene(values, image, fragment, fragment | still,
+                                   [{"mask": fragment, "dislocation": shift}], "dislocation")
+    moved = lambda mask: np.roll(mask, 12, axis=1)
+    np.testing.assert_array_equal(scene[moved(fragment)], 800)
+    np.testing.assert_array_equal(scene[moved(rim & ~cleft)], 420)  # its rim went with it ...
+    np.testing.assert_array_equal(scene[moved(cleft)], 40)  # ... but not the cleft, which is the still bone's too
+    np.testing.assert_array_equal(scene[still], 800)
+    assert np.all(np.abs(scene[fragment] - 40) <= 1)  # the place it left is tissue
+
+
 @pytest.fixture(scope="module")
 def small_atlas(tmp_path_factory):
     return generate_atlas(tmp_path_factory.mktemp("atlas") / "atlas", subjects=1, seed=2, params=COARSE, workers=1)

@@ -98,7 +98,7 @@ def test_splatted_drr_matches_ray_cast_drr(phantom):
     geometry = nominal_view("ap", (0.0, 0.0, 0.0), shape=(96, 96), pixel_size_mm=2.4)
     contrast = sitk.Cast(labels > 0, sitk.sitkFloat32) * (hu_to_attenuation(ct) - hu_to_attenuation(0.0))
     reference = line_integrals(contrast, geometry)
-    body = reg.sample_body(labels, [1, 2], 1.5, ct)
+    body = reg.sample_body(labels, [1, 2], 1.5, ct, rim=False)  # the labels alone, as the reference
     splatted = reg.splat_drrs([body], np.eye(4)[None, None], geometry.projection_matrix, geometry.shape, geometry.pixel_size)[0]
     blurred = sitk.GetArrayFromImage(sitk.SmoothingRecursiveGaussian(sitk.GetImageFromArray(reference), 1.0))
     smooth_splat = sitk.GetArrayFromImage(sitk.SmoothingRecursiveGaussian(sitk.GetImageFromArray(splatted), 1.0))
@@ -123,7 +123,7 @@ def test_body_takes_its_partial_volume_rim_from_the_ct(phantom):
     values[rim] = 350.0  # half bone, as a partial-volume voxel just outside the label
     rimmed = sitk.GetImageFromArray(values)
     rimmed.CopyInformation(ct)
-    plain, body = reg.sample_body(labels, [1], 1.5, ct), reg.sample_body(labels, [1], 1.5, rimmed, rim=True)
+    plain, body = reg.sample_body(labels, [1], 1.5, ct, rim=False), reg.sample_body(labels, [1], 1.5, rimmed)
     contrast = hu_to_attenuation(350.0) - hu_to_attenuation(0.0)
     assert body.weights.sum() - plain.weights.sum() == pytest.approx(contrast * rim.sum() * 1.5 ** 3, rel=1e-4)
     # another label's voxels are its own, and a cleft voxel touching both labels is neither's rim
@@ -131,17 +131,17 @@ def test_body_takes_its_partial_volume_rim_from_the_ct(phantom):
     label_array[other] = 2
     relabelled = sitk.GetImageFromArray(label_array)
     relabelled.CopyInformation(labels)
-    shared = reg.sample_body(relabelled, [1], 1.5, rimmed, rim=True)
+    shared = reg.sample_body(relabelled, [1], 1.5, rimmed)
     own_rim = rim & ~ndimage.binary_dilation(other)
     assert 0 < own_rim.sum() < (rim & ~other).sum()
     assert shared.weights.sum() - plain.weights.sum() == pytest.approx(contrast * own_rim.sum() * 1.5 ** 3, rel=1e-4)
-    # only when asked for; tissue below water's attenuation adds nothing; a binary DRR has no rim
-    assert reg.sample_body(labels, [1], 1.5, rimmed).weights.sum() == pytest.approx(plain.weights.sum(), rel=1e-6)
+    # not when declined; tissue below water's attenuation adds nothing; a binary DRR has no rim
+    assert reg.sample_body(labels, [1], 1.5, rimmed, rim=False).weights.sum() == pytest.approx(plain.weights.sum(), rel=1e-6)
     values[rim] = -100.0
     fat = sitk.GetImageFromArray(values)
     fat.CopyInformation(ct)
-    assert reg.sample_body(labels, [1], 1.5, fat, rim=True).weights.sum() == pytest.approx(plain.weights.sum(), rel=1e-6)
-    assert len(reg.sample_body(labels, [1], 1.5, rim=True).points) == one.sum()
+    assert reg.sample_body(labels, [1], 1.5, fat).weights.sum() == pytest.approx(plain.weights.sum(), rel=1e-6)
+    assert len(reg.sample_body(labels, [1], 1.5).points) == one.sum()
 
 
 def test_sampler_searches_label_boxes_only_and_samples_the_same(phantom):

@@ -6,7 +6,7 @@ the nominal C-arm geometry with the ground-truth fragment labels and the CT (``r
 Per dislocated fragment: translation / rotation error against the true intraoperative pose, split in-plane
 / out-of-plane per view (geometry.transform_error along each view's true direction), success (< 5 mm and
 < 5 deg), wall and CPU seconds per registration, the machine's load. Cases are cached in
-``$FRACTURE_REDUCTION_CACHE/registration-bench-v2`` (a case takes minutes to simulate).
+``$FRACTURE_REDUCTION_CACHE/registration-bench-v3`` (a case takes minutes to simulate).
 
     nice -n 5 python benchmarks/bench_registration.py --cases 40 --minutes 60
 
@@ -33,7 +33,7 @@ from fracture_reduction.logic.simulation.atlas import builtin_atlas, cache_dir
 from fracture_reduction.logic.simulation.case import simulate_case
 
 ROOT = Path(__file__).resolve().parent
-CACHE = cache_dir() / "registration-bench-v2"  # v1: gaps inpainted from the bone beside them too
+CACHE = cache_dir() / "registration-bench-v3"  # v2: moved fragments pasted soft-edged, without their rim; v1: gaps inpainted from the bone beside them too
 
 
 def case_folder(k: int, simulate: bool) -> Path | None:
@@ -89,6 +89,64 @@ def run_case(folder: Path, settings: RegistrationSettings, names=("ap", "inlet")
 
 
 NOTES = """
+## Session 11: how the simulator moved a fragment, and the rim on every body
+
+**Diagnosis.** Session 10 concluded that the small fragments' rotation error was an observability limit of
+AP + inlet. An inverse-crime test says otherwise. Cases 0-5 (15 dislocated fragments) were registered with
+the true geometry (as `known_geometry`) to images made from the registration's own model of the scene: each
+label's CT contrast above soft tissue, moved by its true intraoperative pose, nothing else, projected with
+the simulator's ray caster. Mean mm / deg:
+
+| fluoroscopy images | mean mm / deg | case 0, fragment 22 (27 mL) | case 3, fragment 13 (43 mL) |
+|---|---|---|---|
+| the bench's cases (cache v2) | 0.22 / 0.39 | 0.71 deg | 1.01 deg |
+| the registration's own model, noise-free | 0.14 / 0.17 | 0.16 deg | 0.17 deg |
+| the same with photon noise (1e5 per pixel) | 0.15 / 0.16 | 0.13 deg | 0.16 deg |
+| the same, with the moved fragments pasted as the simulator did | 0.25 / 0.36 | 0.74 deg | 0.67 deg |
+
+With a model that matches the image, the same two views fix a 27 mL fragment's rotation to 0.16 deg, so the
+views are not the limit. The v2 simulator pasted a moved fragment with its mask dilated by one voxel and
+blurred (weight 0.8 in the rim, 0.2 a voxel further). That paste carried whatever the CT held around the
+fragment. At a fracture surface, this is a layer of the neighbouring fragment's bone: the dissection leaves
+the two face to face in the healthy CT. So the moved fragment wore a slab of its neighbour.
+
+**Simulator fix** (`fracture.carried`; caches registration-bench-v3, segmentation-bench-v4). A moved
+fragment carries its own voxels and its partial-volume rim: the unlabelled voxels that share a face with it
+and touch no other bone. It carries nothing of its neighbours, and resampling gives it its new partial
+volumes. Test: after a whole-voxel shift the fragment is 800 HU, its rim 420 HU, the cleft voxel next to the
+still bone is left behind as tissue, and the place it left is tissue.
+
+**Registration: the rim on every body.** The rim model the reference bones got in session 10 now applies to
+the moved fragments too (`Sampler`'s default). On the v3 cases, 40 cases, 100 dislocated fragments:
+
+| | mean mm / deg | median mm / deg | success | successes only: mean mm / deg | >= 50 mL deg | < 50 mL deg |
+|---|---|---|---|---|---|---|
+| known geometry, moved fragments without rim | 0.48 / 0.87 | 0.20 / 0.34 | 97% | 0.28 / 0.47 | 0.31 | 0.77 |
+| known geometry, rim on every body | 0.48 / 0.85 | 0.17 / 0.25 | 96% | 0.26 / 0.47 | 0.27 | 0.82 |
+| solved geometry, moved fragments without rim | 0.61 / 0.87 | 0.36 / 0.40 | 96% | 0.45 / 0.59 | 0.43 | 0.87 |
+| solved geometry, rim on every body (new default; table above) | 0.79 / 0.83 | 0.37 / 0.37 | 97% | 0.47 / 0.53 | 0.35 | 0.84 |
+| session 10's default on the v2 cases (for reference) | 0.68 / 0.65 | 0.36 / 0.35 | 99% | 0.55 / 0.55 | 0.35 | 0.88 |
+
+The size columns count successes only. The two known-geometry rows ran side by side, so their times are not
+comparable. The solved rows' times were 10.40 and 10.39 s.
+
+Among the successes the v3 cases register better than the v2 ones (0.47 / 0.53 against 0.55 / 0.55). The
+mean is carried by three small fragments (15-23 mL) that land on a look-alike pose, against one on
+the v2 cases: case_020 fragment 22, case_035 fragment 23 and case_037 fragment 23. For case_020's fragment,
+GO at the final level is 0.262 at the found pose against 0.246 at the truth. The found pose lies at the 15
+deg motion bound and is flagged unreliable, so more search would not fix it; the objective prefers the
+wrong pose. With 38 small fragments, one failure against three is within chance.
+
+**Time.** The rim on every body made each registration about 0.7 s slower on this machine (10.39 s against
+session 10's 9.70 s). The machine's speed drifts by several percent between runs, so the A/B was interleaved:
+6 cases, 11.36 s against 10.46 s. `body_voxels` now computes densities only at the body and its rim, not
+over the body's whole box (the box around a pelvis holds millions of voxels). It grows masks by slicing
+instead of `binary_dilation`. The voxels and densities are identical (checked against the previous code on
+four bodies, with and without rim and CT); the reference bones' voxels take 0.15 s instead of 0.42 s. The
+bench re-run gave identical errors in 10.38 s; the saving is within the machine's drift. Where a
+registration's time goes (cases 1, 4 and 10, `register_files`): 10-12 s in `register`, 0.5-0.6 s drawing
+the overlays, 0.3 s writing their PNGs, 0.6-0.8 s reading and the rest.
+
 ## Session 10: the reference bones' partial-volume rim
 
 The bias that session 9 found in the geometry step (GO preferring a wrong geometry) came from the DRR's

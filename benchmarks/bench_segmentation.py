@@ -8,7 +8,8 @@ Simulated cases: subject k of the built-in 1 mm atlas (40 subjects, seed 0), fra
 with the simulator's seed clicks (``fracture.place_seeds``: 1 seed in small fragments, 2-3 in large ones,
 plus clicks just inside each patch where the fragment touches another without a visible gap, until 90%
 of the patch is within 15 mm of a click). Cases are generated once into the cache
-(``$FRACTURE_REDUCTION_CACHE/segmentation-bench-v3``; v2 held one contact click per patch, v1 none).
+(``$FRACTURE_REDUCTION_CACHE/segmentation-bench-v4``; v3 pasted moved fragments soft-edged, without
+their partial-volume rim; v2 held one contact click per patch, v1 none).
 
 Real cases: the two PENGWIN fracture CTs of ``../shared/data/pelvic-fracture-ct`` (README there): the
 three masked bone CTs are summed and a soft-tissue background is added outside the bones (a smooth field
@@ -47,6 +48,28 @@ REAL_CT_DIR = REPO.parent / "shared" / "data" / "pelvic-fracture-ct"
 
 # Hand-written notes of past runs, newest first; the report carries them below its table.
 NOTES = """
+## 2026-12-16, session 11: moved fragments carry their rim, not their neighbour (cache v4)
+
+The simulator used to paste a moved fragment with its mask dilated by one voxel and blurred. That paste
+carried whatever the CT held around the fragment, and at a fracture surface this is the neighbouring
+fragment's bone. Where two fragments ended up within about a voxel, the truth's one-voxel background line
+between them held bone HU (diagnosis 1 below). Now `fracture.carried` moves a fragment with its own voxels
+and its partial-volume rim (unlabelled face-neighbours touching no other bone), nothing of its neighbours.
+Registration notes, session 11, give the reason and a test. Every cached case changed, hence
+segmentation-bench-v4.
+
+The table at the top is this session's run: cache v4, the same 30 subjects, categories and seed clicks,
+CMF defaults unchanged. The machine ran nothing else (its 2 workers simulated the cases first).
+
+| cases | Dice mean +- SD | Hausdorff mm | HD95 mm | success | wall (CPU) s |
+|---|---|---|---|---|---|
+| v3 (session 9's table) | 0.939 +- 0.079 | 14.5 +- 16.1 | 4.6 +- 10.2 | 93% | 15.8 (17.8), loaded |
+| v4 (this session) | 0.952 +- 0.055 | 12.2 +- 12.9 | 2.6 +- 4.9 | 97% | 12.1 (17.0) |
+
+The failure left is case_017 (bilateral-2): fragments 11 / 12 (0.78 / 0.42), two fragments of one
+innominate pressed together, the known within-bone contact. The real CTs are unchanged (the simulator does
+not touch them): 0.914 mean, 0.723 min; with the annotators' 3 mm rim, 0.947 and 0.764.
+
 ## 2026-12-15, session 9: real CTs, the partial-volume rule, and the annotators' rim
 
 Where real CT 001 loses Dice (default options, the bench's seeds): its sacrum misses 82 mL (of 215) to
@@ -389,7 +412,7 @@ never a boundary off by a voxel. Measured on the failing cases of the previous r
 """
 
 def case_folder() -> Path:
-    return cache_dir() / "segmentation-bench-v3"
+    return cache_dir() / "segmentation-bench-v4"
 
 
 def _make_case(k: int) -> str:

@@ -165,10 +165,20 @@ def dislocate(fragments: list[dict], static: np.ndarray, image: sitk.Image, rng,
         occupied |= moved
 
 
+def carried(mask: np.ndarray, bone: np.ndarray) -> np.ndarray:
+    """The voxels that move with a fragment ``mask``: its own and its partial-volume rim, the unlabelled
+    voxels sharing a face with it and with no other ``bone`` voxel (a voxel in a cleft holds both
+    sides' partial volumes). A label map holds the voxels at least half bone; the X-ray sees the rest
+    of the bone too, so the rim must move with it (the registration's bodies carry the same rim)."""
+    others = bone & ~mask
+    return mask | (ndimage.binary_dilation(mask) & ~bone & ~ndimage.binary_dilation(others))
+
+
 def compose_scene(ct: np.ndarray, image: sitk.Image, vacated: np.ndarray, bone: np.ndarray,
                   fragments: list[dict], motion_key: str) -> np.ndarray:
     """CT with ``vacated`` voxels inpainted from the soft tissue around them and each fragment's bone
-    pasted at its moved position (soft-edged, so partial-volume edges move with the bone).
+    pasted at its moved position with its partial-volume rim (:func:`carried`; resampling gives the
+    moved copy its new partial volumes).
 
     ``bone``: the bone voxels of ``ct``. They and their partial-volume rim are not interpolated from:
     a gap left beside a bone that stays is tissue, not a blur of that bone."""
@@ -182,11 +192,11 @@ def compose_scene(ct: np.ndarray, image: sitk.Image, vacated: np.ndarray, bone: 
     alpha_total = np.zeros(ct.shape, np.float32)
     content = np.zeros(ct.shape, np.float32)
     for fragment in fragments:
-        source = bounding_box(fragment["mask"], pad=4)  # the soft edge's reach: dilation + 4 SD
+        source = bounding_box(fragment["mask"], pad=2)  # the rim and the interpolation's reach
         target = moved_box(image, source, fragment[motion_key])
         if target is None:
             continue
-        alpha = ndimage.gaussian_filter(ndimage.binary_dilation(fragment["mask"][source]).astype(np.float32), 0.6)
+        alpha = carried(fragment["mask"][source], bone[source]).astype(np.float32)
         reference = box_image(np.zeros([s.stop - s.start for s in target], np.float32), image, target)
         moved_alpha, moved_ct = (sitk.GetArrayFromImage(resample_image(
             box_image(values, image, source), fragment[motion_key], reference, default_value=0.0))
