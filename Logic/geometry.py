@@ -253,6 +253,25 @@ def bounding_box(mask: np.ndarray, pad=0) -> tuple | None:
                  for p, d, n in zip(present, pad, mask.shape))
 
 
+def partial_volume_rim(mask: np.ndarray, others: np.ndarray) -> np.ndarray:
+    """The partial-volume rim of a body ``mask`` (z, y, x): the voxels outside it and outside ``others``
+    (every other body) that share a face with it and with no voxel of ``others``. A label map holds the
+    voxels at least half bone, so the rest of the bone lies in these voxels; a voxel in a cleft between
+    two bodies holds both sides' partial volumes and is neither's rim."""
+    return _face_dilation(mask) & ~mask & ~others & ~_face_dilation(others)
+
+
+def _face_dilation(mask: np.ndarray) -> np.ndarray:
+    """``mask`` grown by its six face neighbours (``ndimage.binary_dilation``'s default, by slicing)."""
+    grown = mask.copy()
+    for axis in range(mask.ndim):
+        ahead, behind = [slice(None)] * mask.ndim, [slice(None)] * mask.ndim
+        ahead[axis], behind[axis] = slice(1, None), slice(None, -1)
+        grown[tuple(ahead)] |= mask[tuple(behind)]
+        grown[tuple(behind)] |= mask[tuple(ahead)]
+    return grown
+
+
 def box_image(array: np.ndarray, reference: sitk.Image, box: tuple | None = None) -> sitk.Image:
     """``array`` (z, y, x) as an image on the part ``box`` of ``reference``'s grid (the whole grid when
     None): spacing and direction of ``reference``, origin at the box's first voxel."""

@@ -72,8 +72,9 @@ from scipy import ndimage
 
 from fracture_reduction.logic import io
 from fracture_reduction.logic.errors import InputError
-from fracture_reduction.logic.geometry import (anatomical_terms, apply_transform, bounding_box, check_rigid, compose,
-                                                index_to_physical_matrix, invert, rigid_matrix, transform_error)
+from fracture_reduction.logic.geometry import (anatomical_terms, apply_transform, check_rigid, compose,
+                                                index_to_physical_matrix, invert, partial_volume_rim, rigid_matrix,
+                                                transform_error)
 from fracture_reduction.logic.optimise import cma_minimise
 from fracture_reduction.logic.planning import check_label_map
 from fracture_reduction.logic.projection import CArmGeometry, bin_pixels, hu_to_attenuation
@@ -171,9 +172,8 @@ def body_voxels(labels: sitk.Image, values, ct: sitk.Image | None = None, within
     if not inside.any():
         raise InputError(f"label(s) {sorted(values)}: no voxels in the label map")
     candidates = inside
-    if rim and ct is not None:  # a cleft voxel next to another label holds both bones' partial volumes: neither's rim
-        unlabelled = array[within] == 0
-        candidates = inside | (_face_dilation(inside) & unlabelled & ~_face_dilation(~unlabelled & ~inside))
+    if rim and ct is not None:
+        candidates = inside | partial_volume_rim(inside, (array[within] != 0) & ~inside)
     index = np.argwhere(candidates)
     if ct is None:
         return index + [w.start for w in within], np.full(len(index), BONE_ATTENUATION)
@@ -183,17 +183,6 @@ def body_voxels(labels: sitk.Image, values, ct: sitk.Image | None = None, within
     density = np.where(own, np.maximum(contrast, 0.1 * BONE_ATTENUATION), contrast)
     taken = own | (density > 0)
     return index[taken] + [w.start for w in within], density[taken].astype(np.float64)
-
-
-def _face_dilation(mask: np.ndarray) -> np.ndarray:
-    """``mask`` grown by the six face neighbours (``ndimage.binary_dilation``'s default, by slicing)."""
-    grown = mask.copy()
-    for axis in range(mask.ndim):
-        ahead, behind = [slice(None)] * mask.ndim, [slice(None)] * mask.ndim
-        ahead[axis], behind[axis] = slice(1, None), slice(None, -1)
-        grown[tuple(ahead)] |= mask[tuple(behind)]
-        grown[tuple(behind)] |= mask[tuple(ahead)]
-    return grown
 
 
 def block_samples(labels: sitk.Image, index: np.ndarray, density: np.ndarray, spacing_mm: float,

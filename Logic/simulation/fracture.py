@@ -20,7 +20,8 @@ from scipy.spatial.transform import Rotation
 
 from fracture_reduction.logic.errors import InputError
 from fracture_reduction.logic.geometry import (apply_transform, bounding_box, box_image, invert, moved_box,
-                                                resample_image, rigid_matrix, rigid_params, voxel_centers)
+                                                partial_volume_rim, resample_image, rigid_matrix, rigid_params,
+                                                voxel_centers)
 from fracture_reduction.logic.simulation.anatomy import BONE_NAMES, FRAGMENT_BASE, LEFT_INNOMINATE, RIGHT_INNOMINATE
 from fracture_reduction.logic.simulation.ct import inpaint
 
@@ -166,12 +167,10 @@ def dislocate(fragments: list[dict], static: np.ndarray, image: sitk.Image, rng,
 
 
 def carried(mask: np.ndarray, bone: np.ndarray) -> np.ndarray:
-    """The voxels that move with a fragment ``mask``: its own and its partial-volume rim, the unlabelled
-    voxels sharing a face with it and with no other ``bone`` voxel (a voxel in a cleft holds both
-    sides' partial volumes). A label map holds the voxels at least half bone; the X-ray sees the rest
-    of the bone too, so the rim must move with it (the registration's bodies carry the same rim)."""
-    others = bone & ~mask
-    return mask | (ndimage.binary_dilation(mask) & ~bone & ~ndimage.binary_dilation(others))
+    """The voxels that move with a fragment ``mask``: its own and its partial-volume rim
+    (:func:`geometry.partial_volume_rim` against the other ``bone`` voxels). The X-ray sees the bone in
+    the rim too, so it must move with the fragment; the registration's bodies carry the same rim."""
+    return mask | partial_volume_rim(mask, bone & ~mask)
 
 
 def compose_scene(ct: np.ndarray, image: sitk.Image, vacated: np.ndarray, bone: np.ndarray,
