@@ -373,34 +373,58 @@ class FixedView:
         return shift @ (geometry or self.geometry).projection_matrix
 
 
-def _footprint(bodies: list[Body], poses: np.ndarray, geometry: CArmGeometry) -> np.ndarray:
-    """Boolean detector image of where ``bodies`` at ``poses`` (B, 4, 4) project (``geometry``'s pixels)."""
+def _footprint(bodies: list[Body], poses: np.ndarray, geometry: CArmGeometry, closing: int = 2) -> np.ndarray:
+    """Boolean detector image of where ``bodies`` at ``poses`` (B, 4, 4) project (``geometry``'s pixels),
+    gaps between the samples' pixels closed by ``closing`` iterations."""
     points = np.concatenate([apply_transform(p, b.points) for b, p in zip(bodies, poses)])
     pixels = np.round(geometry.project(points)).astype(np.int64)
     rows, cols = geometry.shape
     inside = (pixels[:, 0] >= 0) & (pixels[:, 0] < cols) & (pixels[:, 1] >= 0) & (pixels[:, 1] < rows)
     image = np.zeros(geometry.shape, bool)
     image[pixels[inside, 1], pixels[inside, 0]] = True
-    return ndimage.binary_closing(image, iterations=2)
+    # the closing of a window that holds every pixel it can reach equals the whole image's
+    return _in_window(image, 2 * closing + 1, lambda part: ndimage.binary_closing(part, iterations=closing))
 
 
 def _near(mask: np.ndarray, distance_px: float) -> np.ndarray:
     """Pixels within ``distance_px`` of a true pixel of ``mask``."""
-    return ndimage.distance_transform_edt(~mask) <= distance_px if mask.any() else mask
+    if not mask.any():
+        return mask
+    return _in_window(mask, int(np.ceil(distance_px)) + 1, lambda part: ndimage.distance_transform_edt(~part) <= distance_px)
 
 
-def prepare_view(image: np.ndarray, geometry: CArmGeometry, level: Level, settings: RegistrationSettings,
+def _in_window(image: np.ndarray, pad: int, operation) -> np.ndarray:
+    """``operation`` (image -> image of the same shape) applied to the window of ``image``'s nonzero
+    pixels grown by ``pad``, zero (false) outside it: the whole image's result at the window's cost, for
+    operations whose output is zero farther than ``pad`` from the input's nonzero pixels and reads no
+    farther than the window's edge for the pixels inside."""
+    rows, cols = np.flatnonzero(image.any(axis=1)), np.flatnonzero(image.any(axis=0))
+    if not len(rows):
+        return operation(image)
+    r0, r1 = max(rows[0] - pad, 0), min(rows[-1] + pad + 1, image.shape[0])
+    c0, c1 = max(cols[0] - pad, 0), min(cols[-1] + pad + 1, image.shape[1])
+    part = operation(image[r0:r1, c0:c1])
+    out = np.zeros(image.shape, part.dtype)
+    out[r0:r1, c0:c1] = part
+    return out
+
+
+def prepare_view(binned: np.ndarray, geometry: CArmGeometry, level: Level, settings: RegistrationSettings,
                  moving: list[Body], poses: np.ndarray, still: list[Body] = (), hidden: list[Body] = ()
                  ) -> FixedView | None:
     """Prepare one view for GO at one level (None if the ``moving`` bodies project outside this
-    detector): ``moving`` bodies start at ``poses`` (B, 4, 4) and are optimised; ``still`` bodies stay where they are (identity) and form the DRR background; ``hidden``
-    bodies are somewhere unknown near their CT pose, so the pixels around them are left out of the mask.
+    detector). ``binned``: the fluoroscopy image binned by ``level.downsample`` (:func:`bin_pixels`,
+    made once per level by :func:`image_pyramid`); ``geometry``: its full-resolution C-arm geometry.
+    ``moving`` bodies start at ``poses`` (B, 4, 4) and are optimised; ``still`` bodies stay where they
+    are (identity) and form the DRR background; ``hidden`` bodies are somewhere unknown near their CT
+    pose, so the pixels around them are left out of the mask.
 
     The mask (GO's denominator) holds the pixels within ``margin_mm`` of the moving bodies' footprint,
     away from the hidden ones, whose fixed gradient magnitude is above the ``fixed_percentile``
     percentile of that region: edges the moving bodies can explain, not the skin line or other bones."""
-    binned = bin_pixels(np.asarray(image, dtype=np.float64), level.downsample)
     coarse = geometry.downsampled(level.downsample)
+    if binned.shape != coarse.shape:
+        raise ValueError(f"prepare_view: image {binned.shape} is not the {level.downsample}x-binned detector {coarse.shape}")
     center = np.average([apply_transform(p, b.centroid)[0] for b, p in zip(moving, poses)], axis=0,
                         weights=[b.weights.sum() for b in moving])
     # the samples' true spacing: voxel blocks are whole voxels, so it can differ from level.sample_mm
@@ -417,11 +441,16 @@ def prepare_view(image: np.ndarray, geometry: CArmGeometry, level: Level, settin
     pad = int(np.ceil(3 * sigma))
     r0, r1 = max(rows_any[0] - pad, 0), min(rows_any[-1] + pad + 1, coarse.shape[0])
     c0, c1 = max(cols_any[0] - pad, 0), min(cols_any[-1] + pad + 1, coarse.shape[1])
+    # filter a window around the ROI wide enough for both filters' taps: the ROI's values are the whole image's
+    scale_px = settings.highpass_mm * magnification(coarse, center) / coarse.pixel_size
+    reach = _radius(sigma) + (_radius(scale_px) if settings.highpass_mm else 0)
+    w_r0, w_c0 = max(r0 - reach, 0), max(c0 - reach, 0)
+    window = binned[w_r0:min(r1 + reach, coarse.shape[0]), w_c0:min(c1 + reach, coarse.shape[1])]
     if settings.highpass_mm:  # soft tissue's smooth ramps (the body outline) are no bone edges
-        scale_px = settings.highpass_mm * magnification(coarse, center) / coarse.pixel_size
-        binned = binned - ndimage.gaussian_filter(binned, scale_px, truncate=3.0)
-    gx, gy = _gradients(binned, sigma)
-    gx, gy, region = gx[r0:r1, c0:c1], gy[r0:r1, c0:c1], region[r0:r1, c0:c1]
+        window = window - ndimage.gaussian_filter(window, scale_px, truncate=3.0)
+    gx, gy = _gradients(window, sigma)
+    roi = (slice(r0 - w_r0, r1 - w_r0), slice(c0 - w_c0, c1 - w_c0))
+    gx, gy, region = gx[roi], gy[roi], region[r0:r1, c0:c1]
     view = FixedView(coarse, (c0, r0), (r1 - r0, c1 - c0), sigma, gx, gy, region)
     if still:
         background = splat_drrs(list(still), np.tile(np.eye(4), (1, len(still), 1, 1)), view.projection(),
@@ -461,10 +490,15 @@ def gradient_orientation(view: FixedView, drrs: np.ndarray) -> np.ndarray:
     return scores / max(len(rows), 1)
 
 
+def _radius(sigma: float, truncate: float = 3.0) -> int:
+    """Radius (pixels) of scipy's Gaussian filters' taps: int(truncate sigma + 0.5)."""
+    return int(truncate * sigma + 0.5)
+
+
 def _gaussian_taps(sigma: float, truncate: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
     """Correlation taps (2h + 1,) of a unit Gaussian and of its first derivative (as scipy's
-    ``gaussian_filter1d(..., truncate=3)``: radius h = int(truncate sigma + 0.5))."""
-    radius = int(truncate * sigma + 0.5)
+    ``gaussian_filter1d(..., truncate=3)``, radius h = :func:`_radius`)."""
+    radius = _radius(sigma, truncate)
     x = np.arange(-radius, radius + 1, dtype=np.float64)
     phi = np.exp(-0.5 * x ** 2 / sigma ** 2)
     phi /= phi.sum()
@@ -676,34 +710,45 @@ def _full_resolution(coarse: CArmGeometry, factor: int) -> CArmGeometry:
                    shape=(coarse.shape[0] * factor, coarse.shape[1] * factor))
 
 
-def _reference_views(sample: Sampler, views, geometries, level: Level, settings, reference, moving) -> tuple:
-    """The reference bodies sampled for ``level``, and every view prepared for them at ``geometries``
-    (the pixels around the moving fragments, where the CT has them, left out of the masks)."""
+def image_pyramid(image: np.ndarray, settings: RegistrationSettings) -> dict[int, np.ndarray]:
+    """{binning factor: the fluoroscopy image (rows, cols) binned by it (:func:`bin_pixels`, float64)}
+    for every level of ``settings`` (and the 9-DoF refinement's): each view is binned once."""
+    levels = settings.levels + ((settings.refine_geometry,) if settings.refine_geometry else ())
+    image = np.asarray(image, dtype=np.float64)
+    return {level.downsample: bin_pixels(image, level.downsample) for level in levels}
+
+
+def _reference_views(sample: Sampler, pyramids, geometries, level: Level, settings, reference, moving) -> tuple:
+    """The reference bodies sampled for ``level``, and every view (``pyramids``: :func:`image_pyramid`)
+    prepared for them at ``geometries`` (the pixels around the moving fragments, where the CT has them,
+    left out of the masks)."""
     body = [sample(reference, level.sample_mm)]
     hidden = [sample(moving, max(level.sample_mm, 3.0), weighted=False)] if moving else []
-    return body, [_require(prepare_view(image, geometries[k], level, settings, body, np.eye(4)[None], hidden=hidden),
-                           k, reference) for k, (image, _) in enumerate(views)]
+    return body, [_require(prepare_view(pyramid[level.downsample], geometries[k], level, settings, body,
+                                        np.eye(4)[None], hidden=hidden), k, reference)
+                  for k, pyramid in enumerate(pyramids)]
 
 
-def solve_geometries(sample: Sampler, views, reference: list[int], moving: list[int], settings,
-                     timer: StageTimer, scores: dict) -> list[CArmGeometry]:
+def solve_geometries(sample: Sampler, pyramids, nominal: list[CArmGeometry], reference: list[int],
+                     moving: list[int], settings, timer: StageTimer, scores: dict) -> list[CArmGeometry]:
     """Step 1 (Eq. 9a): each view's geometry from the reference bodies at their CT poses: a rigid
     C-arm motion per level (the bodies' best rigid motion, inverted), then optionally the 9-DoF
     refinement at the last level, kept only if it raises GO. With ``settings.known_geometry`` the
-    given geometries stay, and the reference bodies' GO at them is recorded for the reliability check."""
-    geometries = [g for _, g in views]
+    given geometries stay, and the reference bodies' GO at them is recorded for the reliability check.
+    ``pyramids``: each view's :func:`image_pyramid`; ``nominal``: its starting geometry."""
+    geometries = list(nominal)
     identity = np.eye(4)[None]
     if settings.known_geometry:
         level = settings.levels[-1]
         with timer.stage("geometry, known: scored"):
-            body, fixed_views = _reference_views(sample, views, geometries, level, settings, reference, moving)
+            body, fixed_views = _reference_views(sample, pyramids, geometries, level, settings, reference, moving)
             for k, fixed in enumerate(fixed_views):
                 score = float(_score([fixed], body, identity[None], [fixed.projection()], settings.chunk)[0])
                 scores[f"geometry_{k}_{level.downsample}x"] = (score, score)
         return geometries
     for number, level in enumerate(settings.levels):
         with timer.stage(f"geometry, {level.downsample}x"):
-            body, fixed_views = _reference_views(sample, views, geometries, level, settings, reference, moving)
+            body, fixed_views = _reference_views(sample, pyramids, geometries, level, settings, reference, moving)
             sigma = (settings.geometry_sigma_mm, settings.geometry_sigma_deg) if number == 0 else \
                 (level.sigma_mm, level.sigma_deg)
             starts = settings.geometry_starts[number] if number < len(settings.geometry_starts) else 1
@@ -718,7 +763,7 @@ def solve_geometries(sample: Sampler, views, reference: list[int], moving: list[
     if settings.refine_geometry is not None:
         level = settings.refine_geometry
         with timer.stage("geometry, 9-DoF refinement"):
-            body, fixed_views = _reference_views(sample, views, geometries, level, settings, reference, moving)
+            body, fixed_views = _reference_views(sample, pyramids, geometries, level, settings, reference, moving)
             for k, fixed in enumerate(fixed_views):
                 refined, after, before = solve_geometry_9dof(fixed, body, level, settings, settings.seed + 100 + k)
                 scores[f"geometry_{k}_9dof"] = (before, after)
@@ -746,7 +791,9 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
     timer = StageTimer()
     result = RegistrationResult([], {v: np.eye(4) for v in present}, {v: True for v in present})
     sample = sample or Sampler(labels, ct)
-    geometries = solve_geometries(sample, views, reference, moving, settings, timer, result.scores)
+    pyramids = [image_pyramid(image, settings) for image, _ in views]
+    geometries = solve_geometries(sample, pyramids, [g for _, g in views], reference, moving, settings, timer,
+                                  result.scores)
     result.geometries = geometries
     final = [after for key, (_, after) in result.scores.items()
              if key.endswith(f"_{settings.levels[-1].downsample}x") and key.startswith("geometry")]
@@ -762,8 +809,8 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
             seed = settings.seed + 1000 + 10 * number
             if number < settings.joint_levels:
                 with timer.stage(f"bodies jointly, {level.downsample}x"):
-                    fixed = _seen([prepare_view(image, geometries[k], level, settings, bodies, poses, still)
-                                   for k, (image, _) in enumerate(views)])
+                    fixed = _seen([prepare_view(pyramid[level.downsample], geometries[k], level, settings, bodies,
+                                                poses, still) for k, pyramid in enumerate(pyramids)])
                     if not fixed:
                         continue
                     poses, after, before = solve_rigid(fixed, bodies, poses, level, settings, level.sigma_mm,
@@ -774,8 +821,9 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
                 for index in sorted(range(len(moving)), key=lambda i: -bodies[i].weights.sum()):
                     current = dict(zip(moving, poses))
                     others = _others(sample, reference, moving, current, moving[index], level.sample_mm)
-                    fixed = _seen([prepare_view(image, geometries[k], level, settings, [bodies[index]],
-                                                poses[index][None], others) for k, (image, _) in enumerate(views)])
+                    fixed = _seen([prepare_view(pyramid[level.downsample], geometries[k], level, settings,
+                                                [bodies[index]], poses[index][None], others)
+                                   for k, pyramid in enumerate(pyramids)])
                     if not fixed:  # outside every detector: left where it was, flagged below
                         continue
                     # the others as obstacles, from samples no finer than the obstacles' 2 mm grid
@@ -788,7 +836,7 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
         for index, label in enumerate(moving):
             result.poses[label] = poses[index]
         with timer.stage("reliability"):
-            _judge_fragments(result, sample, views, moving, reference, settings)
+            _judge_fragments(result, sample, pyramids, moving, reference, settings)
     for label in moving:  # a reference bone keeps its known pose even if it is out of view
         if not _projects_inside(sample([label], 4.0, label, weighted=False), result.poses[label], geometries):
             result.warnings.append(f"fragment {label} projects outside every detector")
@@ -821,7 +869,7 @@ def _others(sample: Sampler, reference, moving, poses: dict, label: int, spacing
                                               if v != label]
 
 
-def _judge_fragments(result: RegistrationResult, sample: Sampler, views, moving, reference, settings) -> None:
+def _judge_fragments(result: RegistrationResult, sample: Sampler, pyramids, moving, reference, settings) -> None:
     """Per moving fragment: its own GO (mask around its footprint, the others as background) at its
     start and final pose over all views; reliable when final >= ``reliable_go`` and >= start."""
     level = settings.levels[-1]
@@ -829,8 +877,9 @@ def _judge_fragments(result: RegistrationResult, sample: Sampler, views, moving,
     for label in moving:
         still = _others(sample, reference, moving, result.poses, label, level.sample_mm)
         candidates = np.stack([np.eye(4), result.poses[label]])[:, None]
-        fixed = _seen([prepare_view(image, result.geometries[k], level, settings, [bodies[label]],
-                                    result.poses[label][None], still) for k, (image, _) in enumerate(views)])
+        fixed = _seen([prepare_view(pyramid[level.downsample], result.geometries[k], level, settings,
+                                    [bodies[label]], result.poses[label][None], still)
+                       for k, pyramid in enumerate(pyramids)])
         if not fixed:
             result.reliable[label] = False
             continue
@@ -956,7 +1005,19 @@ def _fragment_drr(body: Body, pose: np.ndarray, geometry: CArmGeometry, factor: 
     coarse = geometry.downsampled(factor)
     drr = splat_drrs([body], pose[None, None], coarse.projection_matrix, coarse.shape, coarse.pixel_size)[0]
     sigma = smoothing_px(max(body.spacing_mm, level.sample_mm), coarse, apply_transform(pose, body.centroid)[0])
-    return ndimage.gaussian_filter(drr, sigma)
+    # the blur of zeros is zero: filter only the window where it can reach the fragment
+    return _in_window(drr, _radius(sigma, 4.0), lambda part: ndimage.gaussian_filter(part, sigma))
+
+
+_CANNY_REACH = 16  # pixels: well beyond the reach of its Gaussian (variance 1) and derivative, a few pixels
+
+
+def _edges(drr: np.ndarray) -> np.ndarray:
+    """Canny edges (boolean) of a fragment's DRR normalised to its maximum, found in the window around it."""
+    def canny(part):
+        scaled = sitk.GetImageFromArray((part / drr.max()).astype(np.float32))
+        return sitk.GetArrayFromImage(sitk.CannyEdgeDetection(scaled, 0.02, 0.08, [1.0, 1.0])) > 0
+    return _in_window(drr, _CANNY_REACH, canny)
 
 
 def overlay_image(image: np.ndarray, geometry: CArmGeometry, bodies: dict, poses: dict, planned: dict,
@@ -976,15 +1037,14 @@ def overlay_image(image: np.ndarray, geometry: CArmGeometry, bodies: dict, poses
         drr = _fragment_drr(bodies[label], poses[label], geometry, factor, level)
         if drr.max() <= 0:
             continue
-        scaled = sitk.GetImageFromArray((drr / drr.max()).astype(np.float32))
-        edges = sitk.GetArrayFromImage(sitk.CannyEdgeDetection(scaled, 0.02, 0.08, [1.0, 1.0])) > 0
-        rgb[np.kron(edges, np.ones((factor, factor), bool))] = colour
+        rgb[np.kron(_edges(drr), np.ones((factor, factor), bool))] = colour
     return np.round(rgb).astype(np.uint8)
 
 
 def _write_png(path: Path, rgb: np.ndarray) -> None:
     with io.atomic_path(path, overwrite=True) as temporary:
-        sitk.WriteImage(sitk.GetImageFromArray(rgb, isVector=True), str(temporary))
+        # zlib level 2: a quarter of the default's time for a file 17% larger
+        sitk.WriteImage(sitk.GetImageFromArray(rgb, isVector=True), str(temporary), True, 2)
 
 
 def _read_views(views) -> list[tuple[str, np.ndarray, CArmGeometry]]:

@@ -13,8 +13,8 @@ from fracture_reduction.logic import io
 from fracture_reduction.logic import registration as reg
 from fracture_reduction.logic.errors import InputError
 from fracture_reduction.logic.geometry import apply_transform, compose, invert, rigid_matrix
-from fracture_reduction.logic.projection import (CArmGeometry, fluoroscopy_image, hu_to_attenuation, line_integrals,
-                                                 nominal_view, simulate_fluoroscopy)
+from fracture_reduction.logic.projection import (CArmGeometry, bin_pixels, fluoroscopy_image, hu_to_attenuation,
+                                                 line_integrals, nominal_view, simulate_fluoroscopy)
 from fracture_reduction.logic.simulation.anatomy import reference_labels
 from fracture_reduction.logic.timing import StageTimer
 
@@ -210,6 +210,29 @@ def test_fused_gradient_orientation_equals_the_scipy_formula():
     np.testing.assert_allclose(reg.gradient_orientation(view, drrs), expected, atol=2e-6)
 
 
+def test_window_operations_equal_the_whole_images():
+    # the masks, blurs and edges are made on a window around the bodies: the same pixels as on the detector
+    rng = np.random.default_rng(0)
+    for corner in [(0, 0), (60, 90), (170, 200)]:  # touching the border, inside, across the far border
+        image = np.zeros((200, 240), np.float32)
+        patch = (slice(corner[0], corner[0] + 35), slice(corner[1], corner[1] + 50))
+        image[patch] = rng.random(image[patch].shape) > 0.4
+        image = ndimage.gaussian_filter(image, 1.0) * (image > 0)
+        mask = image > 0
+        sigma = 2.3
+        blurred = ndimage.gaussian_filter(image, sigma)
+        np.testing.assert_array_equal(
+            reg._in_window(image, reg._radius(sigma, 4.0), lambda part: ndimage.gaussian_filter(part, sigma)), blurred)
+        np.testing.assert_array_equal(reg._near(mask, 17.5), ndimage.distance_transform_edt(~mask) <= 17.5)
+        np.testing.assert_array_equal(reg._in_window(mask, 5, lambda part: ndimage.binary_closing(part, iterations=2)),
+                                      ndimage.binary_closing(mask, iterations=2))
+        # edges where the image stops abruptly: Canny reads the zeros beyond
+        scaled = sitk.GetImageFromArray((image / image.max()).astype(np.float32))
+        edges = sitk.GetArrayFromImage(sitk.CannyEdgeDetection(scaled, 0.02, 0.08, [1.0, 1.0])) > 0
+        assert edges.sum() > 50
+        np.testing.assert_array_equal(reg._edges(image), edges)
+
+
 def test_gradient_orientation_peaks_at_the_true_pose(phantom):
     ct, labels = phantom
     geometry = nominal_view("ap", (0.0, 0.0, 0.0), shape=(128, 128), pixel_size_mm=1.8)
@@ -217,7 +240,8 @@ def test_gradient_orientation_peaks_at_the_true_pose(phantom):
     fixed_image = fixed_image + np.random.default_rng(1).normal(0, 0.01, fixed_image.shape)
     level = reg.Level(2, 1.5, 10, 1.0, 1.0, 10)
     body = [reg.sample_body(labels, [1, 2], level.sample_mm, ct)]
-    view = reg.prepare_view(fixed_image, geometry, level, reg.RegistrationSettings(), body, np.eye(4)[None])
+    view = reg.prepare_view(bin_pixels(fixed_image, level.downsample), geometry, level, reg.RegistrationSettings(),
+                            body, np.eye(4)[None])
     shifts = [np.zeros(6), np.array([3.0, 0, 0, 0, 0, 0]), np.array([0, 0, 3.0, 0, 0, 0]),
               np.array([0, 0, 0, 0, np.radians(4), 0])]
     poses = np.stack([rigid_matrix(s, body[0].centroid)[None] for s in shifts])
@@ -239,13 +263,14 @@ def test_geometry_step_recovers_the_c_arm_placement(scene, registered):
 
 def test_geometry_search_keeps_the_best_of_several_starts(scene):
     images = [sitk.GetArrayFromImage(sitk.ReadImage(path)) for path, _ in scene["views"]]
-    views = list(zip(images, [CArmGeometry.load(path) for _, path in scene["views"]]))
+    nominal = [CArmGeometry.load(path) for _, path in scene["views"]]
     one_level = replace(FAST, levels=FAST.levels[:1])
 
     def final_go(settings):
         scores = {}
-        reg.solve_geometries(reg.Sampler(scene["labels"]), views, [1, 11], [21], settings, StageTimer(), scores)
-        return [scores[f"geometry_{k}_1x"][1] for k in range(len(views))]
+        reg.solve_geometries(reg.Sampler(scene["labels"]), [reg.image_pyramid(i, settings) for i in images], nominal,
+                             [1, 11], [21], settings, StageTimer(), scores)
+        return [scores[f"geometry_{k}_1x"][1] for k in range(len(images))]
 
     # the second start searches with the seed a single search of seed 1000 would use
     first, second = final_go(one_level), final_go(replace(one_level, seed=1000))
