@@ -115,7 +115,9 @@ class RegistrationSettings:
     the range of intraoperative motion), so a fragment cannot drift onto a look-alike pose far away. Fragments
     do not pass through each other or the still bones: a body solved on its own pays ``overlap_weight``
     times the fraction of its samples deep inside the others (:class:`Obstacles`) beyond
-    ``overlap_tolerance``. ``chunk``: candidates whose DRRs are held in memory at once."""
+    ``overlap_tolerance``. ``body_similarity``: what step 2 maximises (:func:`similarity`: "go", "gc" or
+    "go+gc"); step 1 and the reliability check use GO. ``chunk``: candidates whose DRRs are held in
+    memory at once."""
     levels: tuple = (Level(8, 3.0, 40, 4.0, 4.0, 20), Level(4, 2.0, 20, 1.0, 1.0, 20), Level(2, 1.0, 12, 0.5, 0.5, 30))
     geometry_sigma_mm: float = 8.0
     geometry_sigma_deg: float = 2.0
@@ -132,6 +134,7 @@ class RegistrationSettings:
     max_rotation_deg: float = 15.0
     overlap_weight: float = 5.0
     overlap_tolerance: float = 0.005
+    body_similarity: str = "go"
     chunk: int = 25
     seed: int = 0
 
@@ -358,14 +361,18 @@ class FixedView:
     mask: np.ndarray
     background_scale: float = 0.0     # image / DRR units of the still bodies' DRR taken out of gx, gy
     moving_threshold: float = 0.0
+    magnitude: np.ndarray | None = None  # of the fixed gradients (gx, gy are unit); None: 1
+    similarity: str = "go"            # what :func:`similarity` scores: "go", "gc" or "go+gc"
 
     @cached_property
-    def mask_pixels(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Rows, columns and fixed unit gradients (gx, gy) of the mask's pixels, as GO reads them; taken
-        at the first GO call, when :func:`prepare_view` has finished the view."""
+    def mask_pixels(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Rows, columns, fixed unit gradients (gx, gy) and gradient magnitude of the mask's pixels, as
+        the similarity kernel reads them; taken at the first call, when :func:`prepare_view` has
+        finished the view."""
         rows, cols = np.nonzero(self.mask)
+        magnitude = np.ones(len(rows)) if self.magnitude is None else self.magnitude[rows, cols]
         return (rows.astype(np.int64), cols.astype(np.int64), self.gx[rows, cols].astype(np.float32),
-                self.gy[rows, cols].astype(np.float32))
+                self.gy[rows, cols].astype(np.float32), magnitude.astype(np.float32))
 
     def projection(self, geometry: CArmGeometry | None = None) -> np.ndarray:
         """The 3x4 projection of ``geometry`` (default: this view's) onto the ROI's pixels."""
@@ -410,14 +417,15 @@ def _in_window(image: np.ndarray, pad: int, operation) -> np.ndarray:
 
 
 def prepare_view(binned: np.ndarray, geometry: CArmGeometry, level: Level, settings: RegistrationSettings,
-                 moving: list[Body], poses: np.ndarray, still: list[Body] = (), hidden: list[Body] = ()
-                 ) -> FixedView | None:
+                 moving: list[Body], poses: np.ndarray, still: list[Body] = (), hidden: list[Body] = (),
+                 similarity: str = "go") -> FixedView | None:
     """Prepare one view for GO at one level (None if the ``moving`` bodies project outside this
     detector). ``binned``: the fluoroscopy image binned by ``level.downsample`` (:func:`bin_pixels`,
     made once per level by :func:`image_pyramid`); ``geometry``: its full-resolution C-arm geometry.
     ``moving`` bodies start at ``poses`` (B, 4, 4) and are optimised; ``still`` bodies stay where they
     are (identity) and form the DRR background; ``hidden`` bodies are somewhere unknown near their CT
-    pose, so the pixels around them are left out of the mask.
+    pose, so the pixels around them are left out of the mask. ``similarity``: what the view scores
+    (:func:`similarity`).
 
     The mask (GO's denominator) holds the pixels within ``margin_mm`` of the moving bodies' footprint,
     away from the hidden ones, whose fixed gradient magnitude is above the ``fixed_percentile``
@@ -451,7 +459,7 @@ def prepare_view(binned: np.ndarray, geometry: CArmGeometry, level: Level, setti
     gx, gy = _gradients(window, sigma)
     roi = (slice(r0 - w_r0, r1 - w_r0), slice(c0 - w_c0, c1 - w_c0))
     gx, gy, region = gx[roi], gy[roi], region[r0:r1, c0:c1]
-    view = FixedView(coarse, (c0, r0), (r1 - r0, c1 - c0), sigma, gx, gy, region)
+    view = FixedView(coarse, (c0, r0), (r1 - r0, c1 - c0), sigma, gx, gy, region, similarity=similarity)
     if still:
         background = splat_drrs(list(still), np.tile(np.eye(4), (1, len(still), 1, 1)), view.projection(),
                                 view.shape, coarse.pixel_size)[0]
@@ -461,6 +469,7 @@ def prepare_view(binned: np.ndarray, geometry: CArmGeometry, level: Level, setti
     magnitude = np.hypot(gx, gy)
     view.mask = region & (magnitude > np.percentile(magnitude[region], settings.fixed_percentile))
     view.gx, view.gy = gx / np.maximum(magnitude, 1e-12), gy / np.maximum(magnitude, 1e-12)
+    view.magnitude = magnitude
     drr = splat_drrs(moving, poses[None], view.projection(), view.shape, coarse.pixel_size)[0]
     gxm, gym = _gradients(drr, sigma)
     view.moving_threshold = settings.moving_fraction * float(np.hypot(gxm, gym).max())
@@ -480,14 +489,42 @@ def _intensity_scale(gx, gy, bx, by, region) -> float:
 
 def gradient_orientation(view: FixedView, drrs: np.ndarray) -> np.ndarray:
     """GO similarity (K,) of DRRs (K, rows, cols) (on the view's ROI) against a prepared fixed view
-    (module doc). The same Gaussian-derivative gradients as :func:`_gradients` (reflected borders), fused
-    with the GO sum in one pass per DRR and evaluated only at the mask's pixels."""
+    (module doc)."""
+    return _similarities(view, drrs)[0]
+
+
+def gradient_correlation(view: FixedView, drrs: np.ndarray) -> np.ndarray:
+    """Gradient correlation (K,) (after Penney et al. 1998): the normalised cross-correlation, over the
+    mask's pixels, of the fixed image's gradient components (gx and gy together) with the DRR's. Unlike
+    GO it weighs each pixel by the strength of both edges, so an edge of the image must be matched by an
+    edge of the fragment of like contrast, not only of like direction."""
+    return _similarities(view, drrs)[1]
+
+
+def similarity(view: FixedView, drrs: np.ndarray) -> np.ndarray:
+    """The score (K,) ``view.similarity`` names: GO, GC or their mean ("go+gc")."""
+    go, gc = _similarities(view, drrs)
+    return {"go": go, "gc": gc, "go+gc": 0.5 * (go + gc)}[view.similarity]
+
+
+def _similarities(view: FixedView, drrs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """GO and GC (K,) each of DRRs (K, rows, cols). The same Gaussian-derivative gradients as
+    :func:`_gradients` (reflected borders), fused with both sums in one pass per DRR and evaluated only
+    at the mask's pixels."""
     smooth, derivative = _gaussian_taps(view.sigma_px)
-    rows, cols, fixed_gx, fixed_gy = view.mask_pixels
-    scores = np.zeros(len(drrs))
-    _go_kernel(np.ascontiguousarray(drrs, dtype=np.float32), smooth, derivative, rows, cols, fixed_gx, fixed_gy,
-               np.float32(view.moving_threshold ** 2), scores)
-    return scores / max(len(rows), 1)
+    rows, cols, fixed_gx, fixed_gy, magnitude = view.mask_pixels
+    go, moving = np.zeros(len(drrs)), np.zeros((len(drrs), 3))
+    _similarity_kernel(np.ascontiguousarray(drrs, dtype=np.float32), smooth, derivative, rows, cols, fixed_gx,
+                       fixed_gy, magnitude, np.float32(view.moving_threshold ** 2), go, moving)
+    # GC from the sums: fixed components a = magnitude x unit gradient, moving b; 2n values each
+    a = np.concatenate([fixed_gx * magnitude, fixed_gy * magnitude]).astype(np.float64)
+    count = max(len(a), 1)
+    sum_b, sum_bb, sum_ab = moving.T
+    covariance = sum_ab - a.sum() * sum_b / count
+    variance_b = np.maximum(sum_bb - sum_b ** 2 / count, 0.0)
+    variance_a = max(float(np.sum(a ** 2) - a.sum() ** 2 / count), 0.0)
+    gc = np.where(variance_b > 0, covariance / np.sqrt(np.maximum(variance_a * variance_b, 1e-300)), 0.0)
+    return go / max(len(rows), 1), gc
 
 
 def _radius(sigma: float, truncate: float = 3.0) -> int:
@@ -506,10 +543,12 @@ def _gaussian_taps(sigma: float, truncate: float = 3.0) -> tuple[np.ndarray, np.
 
 
 @numba.njit(cache=True, fastmath=True, parallel=True)
-def _go_kernel(drrs, smooth, derivative, rows, cols, fixed_gx, fixed_gy, threshold2, scores):
+def _similarity_kernel(drrs, smooth, derivative, rows, cols, fixed_gx, fixed_gy, magnitude, threshold2, scores,
+                       moving):
     """For each DRR: pad it by reflection (scipy.ndimage's "reflect" border), smooth across rows (for gx)
     and across columns (for gy), take the derivative taps at the mask pixels only, and add cos(2 angle)
-    to the fixed unit gradient where |g|^2 exceeds ``threshold2``. Separable: gx = d/dcol (G_row * I),
+    to the fixed unit gradient where |g|^2 exceeds ``threshold2``; for GC, add up the DRR's gradient
+    components, their squares and their products with the fixed gradient (``moving`` (K, 3)). Separable: gx = d/dcol (G_row * I),
     gy = d/drow (G_col * I); the inner loops run along contiguous rows. DRRs are shared out among the
     cores, each with its own scratch images."""
     count, height, width = drrs.shape
@@ -537,6 +576,9 @@ def _go_kernel(drrs, smooth, derivative, rows, cols, fixed_gx, fixed_gy, thresho
                 for c in range(width):
                     along_cols[r, c] += w * padded[r, c + t]
         total = 0.0
+        sum_b = 0.0
+        sum_bb = 0.0
+        sum_ab = 0.0
         for n in range(rows.shape[0]):
             r, c = rows[n], cols[n]
             gx = np.float32(0.0)
@@ -545,10 +587,16 @@ def _go_kernel(drrs, smooth, derivative, rows, cols, fixed_gx, fixed_gy, thresho
                 gx += derivative[t] * along_rows[r, c + t]
                 gy += derivative[t] * along_cols[r + t, c]
             magnitude2 = gx * gx + gy * gy
+            dot = gx * fixed_gx[n] + gy * fixed_gy[n]
             if magnitude2 > threshold2 and magnitude2 > 1e-30:
-                dot = gx * fixed_gx[n] + gy * fixed_gy[n]
                 total += 2.0 * dot * dot / magnitude2 - 1.0
+            sum_b += gx + gy
+            sum_bb += magnitude2
+            sum_ab += dot * magnitude[n]
         scores[k] = total
+        moving[k, 0] = sum_b
+        moving[k, 1] = sum_bb
+        moving[k, 2] = sum_ab
 
 
 def _score(views: list[FixedView], bodies: list[Body] | PackedSamples, poses: np.ndarray, projections,
@@ -562,7 +610,7 @@ def _score(views: list[FixedView], bodies: list[Body] | PackedSamples, poses: np
         for start in range(0, poses.shape[0], chunk):
             part = slice(start, start + chunk)
             drrs = splat_drrs(packed, poses[part], projection[part], view.shape, view.geometry.pixel_size)
-            score[part] += gradient_orientation(view, drrs)
+            score[part] += similarity(view, drrs)
     return score / len(views)
 
 
@@ -810,7 +858,8 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
             if number < settings.joint_levels:
                 with timer.stage(f"bodies jointly, {level.downsample}x"):
                     fixed = _seen([prepare_view(pyramid[level.downsample], geometries[k], level, settings, bodies,
-                                                poses, still) for k, pyramid in enumerate(pyramids)])
+                                                poses, still, similarity=settings.body_similarity)
+                                   for k, pyramid in enumerate(pyramids)])
                     if not fixed:
                         continue
                     poses, after, before = solve_rigid(fixed, bodies, poses, level, settings, level.sigma_mm,
@@ -822,7 +871,8 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
                     current = dict(zip(moving, poses))
                     others = _others(sample, reference, moving, current, moving[index], level.sample_mm)
                     fixed = _seen([prepare_view(pyramid[level.downsample], geometries[k], level, settings,
-                                                [bodies[index]], poses[index][None], others)
+                                                [bodies[index]], poses[index][None], others,
+                                                similarity=settings.body_similarity)
                                    for k, pyramid in enumerate(pyramids)])
                     if not fixed:  # outside every detector: left where it was, flagged below
                         continue
