@@ -14,8 +14,9 @@ Source study section 3.3, Eqs. (9a-b):
    its samples deep inside them is penalised (:class:`Obstacles`), which rules out poses where a small
    fragment's edges happen to line up with GO but its bone lies inside a neighbour.
 Both steps are CMA-ES searches (:func:`optimise.cma_minimise`) over a resolution pyramid (``Level``:
-detector binning, sample spacing, population, sigma mm / deg, generations), maximising gradient
-orientation (GO) between the fluoroscopy image and a DRR. A whole population's DRRs are made in one
+detector binning, sample spacing, population, sigma mm / deg, generations), maximising a gradient
+similarity between the fluoroscopy image and a DRR: gradient orientation (GO) for the geometry, gradient
+correlation (GC) for the bodies (``body_searches``, below). A whole population's DRRs are made in one
 vectorised call by splatting the bodies' weighted voxel samples onto the detector (:func:`splat_drrs`),
 on a region of interest around the optimised bodies only.
 
@@ -38,6 +39,19 @@ pixels within ``margin_mm`` of the optimised bodies' footprint (away from bodies
 |g_F| exceeds the ``fixed_percentile`` (50th) percentile there: the bone edges those bodies can explain,
 not the skin line, the table or other bones; t_M is ``moving_fraction`` (5%) of the largest |g_M| of
 the starting DRR, which drops the flat inside of the bone.
+
+Gradient correlation (after Penney et al. 1998; :func:`gradient_correlation`): the normalised
+cross-correlation of g_F's components with g_M's over the same mask. GO counts an edge by its direction
+only, so a small fragment (15-25 mL) could score higher lying with its edges along some other edge than
+at its true pose: at the last level GO 0.279 at the pose found 22 mm / 11 deg away against 0.246 at the
+truth (case_020's fragment 22). GC also asks that a strong edge of the image be met by a strong edge of
+the fragment, and scored the truth higher in all three such failures of the benchmark (0.63 against
+0.30 there). GC's capture range is narrower, though: from 12 mm off, three of four GC searches at the
+8x level ended 19-31 mm away where GO's found the fragment. So each body is searched at the coarsest
+level with both, and GC keeps the better result; the finer levels search with GC (``body_searches``).
+On the 40-case benchmark this took the mean error from 0.79 mm / 0.83 deg (GO) to 0.55 / 0.51 and
+success from 97% to 99% (benchmark notes, session 12). The geometry step keeps GO, which solves it to
+0.3 mm, and so does the reliability check.
 
 What the optimised bodies are compared with: the fixed image first loses its Gaussian blur of
 ``highpass_mm`` (10 mm at the bodies), so the smooth ramps of soft tissue (the body outline) carry no
@@ -115,8 +129,9 @@ class RegistrationSettings:
     the range of intraoperative motion), so a fragment cannot drift onto a look-alike pose far away. Fragments
     do not pass through each other or the still bones: a body solved on its own pays ``overlap_weight``
     times the fraction of its samples deep inside the others (:class:`Obstacles`) beyond
-    ``overlap_tolerance``. ``body_similarity``: what step 2 maximises (:func:`similarity`: "go", "gc" or
-    "go+gc"); step 1 and the reliability check use GO. ``chunk``: candidates whose DRRs are held in
+    ``overlap_tolerance``. ``body_searches``: per level (levels beyond the tuple take its last), the
+    similarities (:func:`similarity`: "go", "gc" or "go+gc") step 2 searches each body with, one search
+    each; the first one's objective keeps the best result. Step 1 and the reliability check use GO. ``chunk``: candidates whose DRRs are held in
     memory at once."""
     levels: tuple = (Level(8, 3.0, 40, 4.0, 4.0, 20), Level(4, 2.0, 20, 1.0, 1.0, 20), Level(2, 1.0, 12, 0.5, 0.5, 30))
     geometry_sigma_mm: float = 8.0
@@ -134,9 +149,13 @@ class RegistrationSettings:
     max_rotation_deg: float = 15.0
     overlap_weight: float = 5.0
     overlap_tolerance: float = 0.005
-    body_similarity: str = "go"
+    body_searches: tuple = (("gc", "go"), ("gc",))
     chunk: int = 25
     seed: int = 0
+
+    def searches_at(self, number: int) -> tuple:
+        """The similarities the bodies are searched with at level ``number`` (0 = coarsest)."""
+        return self.body_searches[min(number, len(self.body_searches) - 1)]
 
 
 @dataclass
@@ -601,7 +620,8 @@ def _similarity_kernel(drrs, smooth, derivative, rows, cols, fixed_gx, fixed_gy,
 
 def _score(views: list[FixedView], bodies: list[Body] | PackedSamples, poses: np.ndarray, projections,
            chunk: int) -> np.ndarray:
-    """Mean GO over ``views`` of candidates ``poses`` (K, B, 4, 4); ``projections``: per view (3, 4) or
+    """Mean similarity (each view's :func:`similarity`) over ``views`` of candidates ``poses`` (K, B, 4, 4);
+    ``projections``: per view (3, 4) or
     (K, 3, 4). Candidates are rendered ``chunk`` at a time to bound memory."""
     packed = bodies if isinstance(bodies, PackedSamples) else pack_samples(bodies)
     score = np.zeros(poses.shape[0])
@@ -672,46 +692,48 @@ def solve_rigid(views: list[FixedView], bodies: list[Body], initial: np.ndarray,
                 settings: RegistrationSettings, sigma_mm: float, sigma_deg: float, seed: int, bound=None,
                 obstacles: Obstacles | None = None):
     """Jointly optimise the rigid poses of ``bodies`` (starting at ``initial`` (B, 4, 4)), each a
-    rotation about its current centroid then a translation, for the mean GO over ``views``.
-    ``bound`` (mm, deg): candidate poses whose motion (the pose itself: centroid displacement and
-    rotation angle) exceeds it are penalised in proportion to the excess. ``obstacles`` (one body
-    only): the other bodies, penalised as ``RegistrationSettings.overlap_weight`` says.
-    Returns poses (B, 4, 4), final GO, starting GO."""
+    rotation about its current centroid then a translation, for the mean similarity over ``views``
+    less :func:`penalties` (``bound``, ``obstacles``). Returns poses (B, 4, 4), final objective,
+    starting objective."""
     count = len(bodies)
     centers = [apply_transform(initial[b], bodies[b].centroid)[0] for b in range(count)]
-    centroids = np.stack([b.centroid for b in bodies])
 
     def poses_of(x):
         x = x.reshape(len(x), count, 6)
         return np.stack([np.einsum("kij,jl->kil", rigid_matrix(x[:, b], centers[b]), initial[b])
                          for b in range(count)], axis=1)
 
-    def excess(poses):
-        if bound is None:
-            return 0.0
-        moved = np.einsum("kbij,bj->kbi", poses[..., :3, :3], centroids) + poses[..., :3, 3] - centroids
-        cosine = np.clip((np.trace(poses[..., :3, :3], axis1=-2, axis2=-1) - 1) / 2, -1, 1)
-        return (np.maximum(np.linalg.norm(moved, axis=-1) / bound[0] - 1, 0) +
-                np.maximum(np.degrees(np.arccos(cosine)) / bound[1] - 1, 0)).sum(axis=1)
-
-    probes = bodies[0].points[::max(1, len(bodies[0].points) // 2000)]  # enough to measure a share
-
-    def overlap(poses):
-        if obstacles is None:
-            return 0.0
-        inside = obstacles.fraction(probes, poses[:, 0])
-        return settings.overlap_weight * np.maximum(inside - settings.overlap_tolerance, 0.0)
-
     projections = [v.projection() for v in views]
     packed = pack_samples(bodies)
 
     def objective(x):
         poses = poses_of(x)
-        return -_score(views, packed, poses, projections, settings.chunk) + excess(poses) + overlap(poses)
+        return -_score(views, packed, poses, projections, settings.chunk) + penalties(poses, bodies, settings,
+                                                                                      bound, obstacles)
 
     best, value, start = cma_minimise(objective, 6 * count, _rigid_stds(count, sigma_mm, sigma_deg),
                                       level.population, level.max_generations, seed)
     return poses_of(best[None])[0], -value, -start
+
+
+def penalties(poses: np.ndarray, bodies: list[Body], settings: RegistrationSettings, bound=None,
+              obstacles: Obstacles | None = None) -> np.ndarray:
+    """What :func:`solve_rigid` subtracts from the similarity of candidates ``poses`` (K, B, 4, 4):
+    ``bound`` (mm, deg): each body's motion (the pose itself: centroid displacement and rotation angle)
+    beyond it, in proportion to the excess; ``obstacles`` (one body only): ``overlap_weight`` times
+    the share of its samples inside the other bodies beyond ``overlap_tolerance``."""
+    total = np.zeros(len(poses))
+    if bound is not None:
+        centroids = np.stack([b.centroid for b in bodies])
+        moved = np.einsum("kbij,bj->kbi", poses[..., :3, :3], centroids) + poses[..., :3, 3] - centroids
+        cosine = np.clip((np.trace(poses[..., :3, :3], axis1=-2, axis2=-1) - 1) / 2, -1, 1)
+        total += (np.maximum(np.linalg.norm(moved, axis=-1) / bound[0] - 1, 0) +
+                  np.maximum(np.degrees(np.arccos(cosine)) / bound[1] - 1, 0)).sum(axis=1)
+    if obstacles is not None:
+        probes = bodies[0].points[::max(1, len(bodies[0].points) // 2000)]  # enough to measure a share
+        inside = obstacles.fraction(probes, poses[:, 0])
+        total += settings.overlap_weight * np.maximum(inside - settings.overlap_tolerance, 0.0)
+    return total
 
 
 def solve_geometry_9dof(view: FixedView, bodies: list[Body], level: Level, settings: RegistrationSettings,
@@ -858,7 +880,7 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
             if number < settings.joint_levels:
                 with timer.stage(f"bodies jointly, {level.downsample}x"):
                     fixed = _seen([prepare_view(pyramid[level.downsample], geometries[k], level, settings, bodies,
-                                                poses, still, similarity=settings.body_similarity)
+                                                poses, still, similarity=settings.searches_at(number)[0])
                                    for k, pyramid in enumerate(pyramids)])
                     if not fixed:
                         continue
@@ -872,15 +894,22 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
                     others = _others(sample, reference, moving, current, moving[index], level.sample_mm)
                     fixed = _seen([prepare_view(pyramid[level.downsample], geometries[k], level, settings,
                                                 [bodies[index]], poses[index][None], others,
-                                                similarity=settings.body_similarity)
+                                                similarity=settings.searches_at(number)[0])
                                    for k, pyramid in enumerate(pyramids)])
                     if not fixed:  # outside every detector: left where it was, flagged below
                         continue
                     # the others as obstacles, from samples no finer than the obstacles' 2 mm grid
                     obstacles = Obstacles.of(_others(sample, reference, moving, current, moving[index],
                                                      max(level.sample_mm, 2.0))) if settings.overlap_weight else None
-                    pose, after, before = solve_rigid(fixed, [bodies[index]], poses[index][None], level, settings,
-                                                      level.sigma_mm, level.sigma_deg, seed + index, bound, obstacles)
+                    # a search per similarity of the level; the first one's objective picks among them
+                    searches = settings.searches_at(number)
+                    solved = [solve_rigid([replace(view, similarity=similarity) for view in fixed], [bodies[index]],
+                                          poses[index][None], level, settings, level.sigma_mm, level.sigma_deg,
+                                          seed + index, bound, obstacles) for similarity in searches]
+                    found = np.stack([pose for pose, _, _ in solved])
+                    values = _score(fixed, [bodies[index]], found, [view.projection() for view in fixed],
+                                    settings.chunk) - penalties(found, [bodies[index]], settings, bound, obstacles)
+                    pose, after, before = found[int(np.argmax(values))], float(np.max(values)), solved[0][2]
                     poses[index] = pose[0]
                     result.scores[f"body_{moving[index]}_{level.downsample}x"] = (before, after)
         for index, label in enumerate(moving):

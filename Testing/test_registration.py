@@ -286,6 +286,36 @@ def test_geometry_search_keeps_the_best_of_several_starts(scene):
     np.testing.assert_allclose(final_go(replace(one_level, geometry_starts=(2,))), np.maximum(first, second))
 
 
+def test_body_searches_keep_the_best_by_the_first_similarity(scene):
+    images = [sitk.GetArrayFromImage(sitk.ReadImage(path)) for path, _ in scene["views"]]
+    views = list(zip(images, [CArmGeometry.load(path) for _, path in scene["views"]]))
+    one_level = replace(FAST, levels=FAST.levels[:1])
+
+    def solved(searches):
+        result = reg.register(scene["labels"], views, [1, 11], settings=replace(one_level, body_searches=searches))
+        return result.poses[21], result.scores["body_21_1x"][1]
+
+    (gc_pose, gc_value), (go_pose, _) = solved((("gc",),)), solved((("go",),))
+    assert not np.allclose(gc_pose, go_pose)
+    both_pose, both_value = solved((("gc", "go"),))
+    # the same GC search ran, so the pick is at least as good by GC's objective, and is one of the two
+    assert both_value >= gc_value - 1e-9
+    assert np.allclose(both_pose, gc_pose) or np.allclose(both_pose, go_pose)
+
+
+def test_penalties_grow_with_the_motion_beyond_the_bound(phantom):
+    ct, labels = phantom
+    body = reg.sample_body(labels, [1], 3.0, ct)
+    shift = np.eye(4)
+    shift[:3, 3] = [30.0, 0.0, 0.0]
+    turn = rigid_matrix([0, 0, 0, np.radians(30.0), 0, 0], body.centroid)
+    poses = np.stack([np.eye(4), shift, turn, compose(shift, turn)])[:, None]
+    settings = reg.RegistrationSettings()
+    # 30 mm against 25 mm: 0.2; 30 deg against 15 deg: 1.0; both add up
+    np.testing.assert_allclose(reg.penalties(poses, [body], settings, (25.0, 15.0)), [0.0, 0.2, 1.0, 1.2], atol=1e-6)
+    np.testing.assert_allclose(reg.penalties(poses, [body], settings), 0.0)
+
+
 def test_known_pose_recovered(scene, registered):
     fragments = {f["label"]: f for f in registered["fragments"]}
     assert set(fragments) == {1, 11, 21}

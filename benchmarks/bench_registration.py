@@ -89,6 +89,65 @@ def run_case(folder: Path, settings: RegistrationSettings, names=("ap", "inlet")
 
 
 NOTES = """
+## Session 12: gradient correlation for the bodies, and less work per view
+
+**Why GO failed on three small fragments.** In session 11 three fragments of 15-23 mL landed on look-alike
+poses (case_020 fragment 22, case_035 fragment 23, case_037 fragment 23). At the last level (solved
+geometry, the other bodies where the registration put them, mask around the found pose), GO and gradient
+correlation (GC: the normalised cross-correlation of the two images' gradient components over the same
+mask, Penney et al. 1998) at the true pose and at the pose GO found:
+
+| fragment | GO truth / found | GC truth / found |
+|---|---|---|
+| case_020, 22 (23 mL; found 22 mm / 11 deg off) | 0.246 / 0.279 | 0.628 / 0.301 |
+| case_035, 23 (20 mL; 3.4 mm / 6.3 deg off) | 0.185 / 0.226 | 0.598 / 0.527 |
+| case_037, 23 (15 mL; 6.9 mm / 15 deg off) | 0.199 / 0.217 | 0.767 / 0.530 |
+
+GO counts a pixel by its edge direction alone, so a small fragment whose edges lie along some other edge
+scores as well as at its place. GC also asks that a strong edge of the image be met by a strong edge of
+the fragment. The intensity NCC (the high-passed image, still bodies removed, against the fragment's DRR)
+also preferred the truth in all three, less clearly (0.09 / 0.04, 0.05 / 0.02, 0.13 / 0.07).
+
+**GC's capture range.** GC alone failed a case GO had solved, with the true geometry: case_005, fragments
+12 and 13 (47 and 44 mL, 12 mm from their start). At the 8x level GC at the truth is 0.60 against 0.20 at
+the pose found, so the objective was right and the search was lost: of four GC searches (seeds apart)
+three ended 19-31 mm away and one at 0.8 mm, while both GO searches found it (0.4 and 1.1 mm). Hence the
+default: each body is searched at the 8x level with GC and with GO, and the result with the higher GC
+objective (penalties included) is kept; the 4x and 2x levels search with GC
+(`body_searches = (("gc", "go"), ("gc",))`). Same 40 cases, 100 dislocated fragments, mean mm / deg (size
+columns: successes only):
+
+| bodies searched with | geometry | mean | median | success | successes only | >= 50 mL deg | < 50 mL deg | s per registration |
+|---|---|---|---|---|---|---|---|---|
+| GO (session 11) | solved | 0.79 / 0.83 | 0.37 / 0.37 | 97% | 0.47 / 0.53 | 0.35 | 0.84 | 10.38 (session 11) |
+| GC | solved | 0.55 / 0.49 | 0.40 / 0.31 | 99% | 0.54 / 0.44 | 0.30 | 0.68 | 11.26 |
+| mean of GO and GC | solved | 1.00 / 0.96 | 0.37 / 0.32 | 95% | 0.49 / 0.49 | 0.34 | 0.77 | 11.65 |
+| GO at 8x, GC at 4x and 2x | solved | 0.74 / 0.59 | 0.39 / 0.32 | 97% | 0.49 / 0.44 | 0.31 | 0.68 | 10.64 |
+| **GC and GO at 8x (GC picks), GC after (default; table above)** | solved | **0.55 / 0.51** | **0.39 / 0.32** | **99%** | 0.54 / 0.46 | 0.31 | 0.71 | 11.82 |
+| GO (session 11) | known | 0.48 / 0.82 | 0.18 / 0.27 | 97% | 0.31 / 0.49 | 0.29 | 0.84 | 7.60 (session 11) |
+| GC | known | 0.67 / 0.64 | 0.16 / 0.17 | 97% | 0.26 / 0.32 | 0.17 | 0.57 | 6.65 |
+| **GC and GO at 8x, GC after (default)** | known | **0.31 / 0.38** | **0.16 / 0.17** | **99%** | 0.28 / 0.32 | **0.17** | 0.58 | 6.87 |
+
+The failure left in both is case_037's fragment 23 (15 mL; 2.4 mm / 5.3 deg solved, flagged unreliable).
+With the geometry known, fragments of 50 mL and more now turn to 0.17 deg; with it solved, 0.31 deg, the
+geometry's own error (0.3 mm reprojection) being the rest. Translation moved little: GC's median is 0.39
+mm against GO's 0.37, its successes' mean 0.54 against 0.47. The mean of the two scores did worse than
+either (case_005 failed again, and case_020). The reliability check still uses GO (final >= 0.2 and >=
+start): it flags one success (case_035's fragment 23, GO 0.191) and the one failure.
+
+**Time.** Each view is now binned once per level (`image_pyramid`), and the fixed image's high-pass and
+gradients, the footprint's closing and distance transform, and the overlays' blur and Canny edges are
+computed on a window around the bodies (`_in_window`) instead of the whole detector; the overlay PNGs are
+written at zlib level 2 (0.04 s instead of 0.13 s each, 17% larger). Poses, scores and overlay pixels are
+identical (checked on cases 1, 4, 8 and 20; `test_window_operations_equal_the_whole_images`). Interleaved
+A/B on 6 cases: 10.90 -> 10.18 s wall, 19.4 -> 18.5 CPU s. GC is summed in the same compiled pass as GO,
+which costs the kernel 7% (best of 30: 3.23 -> 3.45 ms for 25 DRRs of 220 x 260 px); every search runs
+its full generations either way. Interleaved A/B of session 11's code against GC alone: 10.54 -> 10.86 s;
+the second search at 8x adds 0.56 s (11.26 -> 11.82 s in the bench runs). The machine ran slower this
+session than in session 11: the same cases took 10% more CPU in the first GC run than in session 11's GO
+run, of which the kernel explains 2-3%. Where the time goes (case 1, 3 bodies, GC alone): of 10.6 s in
+`register`, 4.5 s splatting and 3.4 s in the GO / GC kernel; 4.9 s of it is the geometry step.
+
 ## Session 11: how the simulator moved a fragment, and the rim on every body
 
 **Diagnosis.** Session 10 concluded that the small fragments' rotation error was an observability limit of
@@ -459,7 +518,8 @@ def table(results: list[dict], names, settings: RegistrationSettings, started: s
              + ", ground-truth labels, CT-weighted DRRs.", "",
              f"Settings: levels {[tuple(vars(l).values()) for l in settings.levels]} (downsample, sample mm, "
              f"population, sigma mm, sigma deg, max generations), geometry sigma {settings.geometry_sigma_mm} mm / "
-             f"{settings.geometry_sigma_deg} deg, geometry searches per level {settings.geometry_starts}, 9-DoF refinement "
+             f"{settings.geometry_sigma_deg} deg, geometry searches per level {settings.geometry_starts}, the bodies' "
+             f"similarities per level {settings.body_searches} (the first picks), 9-DoF refinement "
              f"{tuple(vars(settings.refine_geometry).values()) if settings.refine_geometry else 'off'}.", "",
              "Errors of the dislocated fragments (mean +- SD over fragments):", "",
              "| category | fragments | translation mm | rotation deg | median mm / deg | success (<5 mm, <5 deg) "
