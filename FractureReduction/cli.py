@@ -28,6 +28,9 @@ def _setup_segment(parser):
     parser.add_argument("--rim", type=float, default=0.0, metavar="MM",
                         help="CMF: each fragment also takes the bone-like partial-volume rim within MM, as clinical "
                              "annotations count it (default 0: voxels at least half bone)")
+    parser.add_argument("--reclaim", type=float, default=None, metavar="MM",
+                        help="CMF: each fragment takes back the bone it alone reaches within MM, the thin plates "
+                             "and tips the regulariser shaves off (default 6; 0: off)")
     _add_common_output(parser, "label map")
 
 
@@ -158,6 +161,8 @@ def run_atlas(args) -> int:
 def run_segment(args) -> int:
     from fracture_reduction.logic.segmentation import segment_files
     options = {"rim_mm": args.rim} if args.rim else {}
+    if args.reclaim is not None:
+        options["reclaim_mm"] = args.reclaim
     result = segment_files(args.ct, args.seeds, args.out, args.method, args.overwrite, **options)
     print(f"{len(result['labels'])} fragments ({', '.join(map(str, result['labels']))}) written to {result['out']} "
           f"in {sum(result['seconds'].values()):.1f} s")

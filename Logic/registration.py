@@ -50,8 +50,8 @@ the fragment, and scored the truth higher in all three such failures of the benc
 8x level ended 19-31 mm away where GO's found the fragment. So each body is searched at the coarsest
 level with both, and GC keeps the better result; the finer levels search with GC (``body_searches``).
 On the 40-case benchmark this took the mean error from 0.79 mm / 0.83 deg (GO) to 0.55 / 0.51 and
-success from 97% to 99% (benchmark notes, session 12). The geometry step keeps GO, which solves it to
-0.3 mm, and so does the reliability check.
+success from 97% to 99% (benchmark notes, session 12; with 20 generations at 2x, 0.54 / 0.50, 100%).
+The geometry step keeps GO, which solves it to 0.3 mm, and so does the reliability check.
 
 What the optimised bodies are compared with: the fixed image first loses its Gaussian blur of
 ``highpass_mm`` (10 mm at the bodies), so the smooth ramps of soft tissue (the body outline) carry no
@@ -131,9 +131,9 @@ class RegistrationSettings:
     times the fraction of its samples deep inside the others (:class:`Obstacles`) beyond
     ``overlap_tolerance``. ``body_searches``: per level (levels beyond the tuple take its last), the
     similarities (:func:`similarity`: "go", "gc" or "go+gc") step 2 searches each body with, one search
-    each; the first one's objective keeps the best result. Step 1 and the reliability check use GO. ``chunk``: candidates whose DRRs are held in
-    memory at once."""
-    levels: tuple = (Level(8, 3.0, 40, 4.0, 4.0, 20), Level(4, 2.0, 20, 1.0, 1.0, 20), Level(2, 1.0, 12, 0.5, 0.5, 30))
+    each; the first one's objective keeps the best result. Step 1 and the reliability check use GO.
+    ``chunk``: candidates whose DRRs are held in memory at once."""
+    levels: tuple = (Level(8, 3.0, 40, 4.0, 4.0, 20), Level(4, 2.0, 20, 1.0, 1.0, 20), Level(2, 1.0, 12, 0.5, 0.5, 20))
     geometry_sigma_mm: float = 8.0
     geometry_sigma_deg: float = 2.0
     geometry_starts: tuple = (1, 2, 1)
@@ -416,7 +416,8 @@ def _near(mask: np.ndarray, distance_px: float) -> np.ndarray:
     """Pixels within ``distance_px`` of a true pixel of ``mask``."""
     if not mask.any():
         return mask
-    return _in_window(mask, int(np.ceil(distance_px)) + 1, lambda part: ndimage.distance_transform_edt(~part) <= distance_px)
+    return _in_window(mask, int(np.ceil(distance_px)) + 1,
+                      lambda part: ndimage.distance_transform_edt(~part) <= distance_px)
 
 
 def _in_window(image: np.ndarray, pad: int, operation) -> np.ndarray:
@@ -451,7 +452,8 @@ def prepare_view(binned: np.ndarray, geometry: CArmGeometry, level: Level, setti
     percentile of that region: edges the moving bodies can explain, not the skin line or other bones."""
     coarse = geometry.downsampled(level.downsample)
     if binned.shape != coarse.shape:
-        raise ValueError(f"prepare_view: image {binned.shape} is not the {level.downsample}x-binned detector {coarse.shape}")
+        raise ValueError(f"prepare_view: image {binned.shape} is not the {level.downsample}x-binned detector "
+                         f"{coarse.shape}")
     center = np.average([apply_transform(p, b.centroid)[0] for b, p in zip(moving, poses)], axis=0,
                         weights=[b.weights.sum() for b in moving])
     # the samples' true spacing: voxel blocks are whole voxels, so it can differ from level.sample_mm
@@ -567,9 +569,9 @@ def _similarity_kernel(drrs, smooth, derivative, rows, cols, fixed_gx, fixed_gy,
     """For each DRR: pad it by reflection (scipy.ndimage's "reflect" border), smooth across rows (for gx)
     and across columns (for gy), take the derivative taps at the mask pixels only, and add cos(2 angle)
     to the fixed unit gradient where |g|^2 exceeds ``threshold2``; for GC, add up the DRR's gradient
-    components, their squares and their products with the fixed gradient (``moving`` (K, 3)). Separable: gx = d/dcol (G_row * I),
-    gy = d/drow (G_col * I); the inner loops run along contiguous rows. DRRs are shared out among the
-    cores, each with its own scratch images."""
+    components, their squares and their products with the fixed gradient (``moving`` (K, 3)).
+    Separable: gx = d/dcol (G_row * I), gy = d/drow (G_col * I); the inner loops run along contiguous
+    rows. DRRs are shared out among the cores, each with its own scratch images."""
     count, height, width = drrs.shape
     taps = smooth.shape[0]
     radius = taps // 2

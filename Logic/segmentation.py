@@ -48,9 +48,12 @@ separated inside that bone alone, under the window that stops at the trabecular 
 geodesic the dearest local cost of its fine voxels, as a 1 mm joint gap, or the ridge where a
 dislocated pubis presses on the other, nearly vanishes in a 2 mm block mean. It is off: it helps the
 simulated cases but lost real CT 001's sacrum and right innominate (benchmarks/results/segmentation.md).
-Option ``rim_mm`` (:func:`grow_rim`) then lets each label take the bone-like partial-volume rim it
-alone reaches, the convention of clinical annotations; off, as the simulator's labels hold the
-voxels at least half bone.
+After the solve each label takes back the bone (by D1, partial-volume rule included) that it alone
+reaches within ``reclaim_mm`` (6 mm; :func:`grow_rim`): the thin plates and tips (a wing of the ilium,
+a spine of a fragment) that the regulariser shaved off, which set the Hausdorff distance of most
+fragments (benchmarks/results/segmentation.md, session 12). Option ``rim_mm`` then lets each label take
+the bone-like partial-volume rim it alone reaches, the convention of clinical annotations; off, as the
+simulator's labels hold the voxels at least half bone.
 
 It is solved coarse to fine, on narrow bands, in physical units (spacing, origin and direction of the
 CT honoured): on a grid of about 2 mm wherever labels compete (a fragment wherever its front arrives, or
@@ -589,8 +592,9 @@ def keep_seeded_components(labels: np.ndarray, seeds_kji: dict) -> np.ndarray:
 def grow_rim(labels: np.ndarray, bone_like: np.ndarray, spacing, reach_mm: float) -> np.ndarray:
     """Each label takes the background voxels that are ``bone_like`` and reachable from it through such
     voxels in face steps within ``reach_mm`` (steps of the finest spacing), unless another label reaches
-    them too: the partial-volume rim that annotators count as bone (in place, returned). A gap between
-    two labels stays background, since both reach it."""
+    them too (in place, returned). A gap between two labels stays background, since both reach it. With
+    D1's bone (``reclaim_mm``): the thin plates and tips the regulariser shaved off; with the intensity
+    model's bone before the partial-volume rule (``rim_mm``): the rim annotators count as bone."""
     steps = max(1, int(round(reach_mm / min(spacing))))
     faces = ndimage.generate_binary_structure(3, 1)
     free = bone_like & (labels == 0)
@@ -650,6 +654,7 @@ class CMFParameters:
     max_edge: float = 8.0              # cap of the geodesic's exponent (local cost <= e^8)
     partial_volume_occupancy: float | None = 0.5  # bone fraction a surface voxel needs (None: off)
     partial_volume_cortex_sd: float = 1.0  # ... beside cortex denser than cortical mean - this many SD
+    reclaim_mm: float = 6.0            # labels then take the bone (by D1) they alone reach within this (0: off)
     rim_mm: float = 0.0                # labels then take the bone-like rim within this, as annotators do (0: off)
     coarse_mm: float = 2.0             # voxel size of the coarse level (one level if the CT is coarser)
     fine_margin: float | None = None   # fine level: voxels whose best label wins by more are not solved
@@ -664,6 +669,15 @@ class CMFParameters:
     closing_mm: float = 0.0            # ... and pits narrower than this (0: enclosed cavities only)
     adapt_intensity: bool = True       # re-estimate the trabecular HU around the seeds (adapt_to_seeds)
     intensity_model: str | None = None  # path of another bone_intensity_model.json
+
+
+def data_probability(ct: np.ndarray, model: IntensityModel, params: CMFParameters, table=None) -> np.ndarray:
+    """P(bone) of every voxel as D1 uses it: the intensity model's, with the partial-volume rule at the
+    bone surface (:func:`partial_volume_probability`, ``params.partial_volume_*``)."""
+    cortical = max(model.bone, key=lambda c: c[1])
+    return partial_volume_probability(ct, bone_probability(ct, model, table), model.soft_tissue[1],
+                                      params.partial_volume_occupancy,
+                                      cortical[1] - params.partial_volume_cortex_sd * cortical[2])
 
 
 def partial_volume_probability(ct: np.ndarray, probability: np.ndarray, tissue_hu: float,
@@ -865,10 +879,7 @@ def cmf_solve(ct: np.ndarray, spacing, seeds_kji: dict, model: IntensityModel, p
     table = bone_probability_table(model)
     hard = hard_seeds(ct, seeds_kji, model)
     with timer.stage("features"):
-        cortical = max(model.bone, key=lambda c: c[1])
-        probability = partial_volume_probability(ct, bone_probability(ct, table=table), model.soft_tissue[1],
-                                                 params.partial_volume_occupancy,
-                                                 cortical[1] - params.partial_volume_cortex_sd * cortical[2])
+        probability = data_probability(ct, model, params, table)
         g = edge_weight(gradient_magnitude(ct, spacing, params.gradient_sigma_mm), params.gradient_scale)
         if two_levels:
             coarse_spacing = spacing * np.array(factors[::-1])
@@ -1199,6 +1210,9 @@ def segment(ct: sitk.Image, seeds: dict, method: str = "cmf", **options) -> Segm
         if params.adapt_intensity:
             model = adapt_to_seeds(model, crop, local, spacing)
         labels, info = cmf_segment_array(crop, spacing, local, model, params, timer)
+        if params.reclaim_mm:  # the thin plates and tips of bone the regulariser shaved off
+            with timer.stage("reclaim"):
+                grow_rim(labels, data_probability(crop, model, params) > 0.5, spacing, params.reclaim_mm)
         if params.rim_mm:
             with timer.stage("rim"):
                 grow_rim(labels, bone_probability(crop, model) > 0.5, spacing, params.rim_mm)

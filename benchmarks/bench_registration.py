@@ -123,12 +123,15 @@ columns: successes only):
 | GC | solved | 0.55 / 0.49 | 0.40 / 0.31 | 99% | 0.54 / 0.44 | 0.30 | 0.68 | 11.26 |
 | mean of GO and GC | solved | 1.00 / 0.96 | 0.37 / 0.32 | 95% | 0.49 / 0.49 | 0.34 | 0.77 | 11.65 |
 | GO at 8x, GC at 4x and 2x | solved | 0.74 / 0.59 | 0.39 / 0.32 | 97% | 0.49 / 0.44 | 0.31 | 0.68 | 10.64 |
-| **GC and GO at 8x (GC picks), GC after (default; table above)** | solved | **0.55 / 0.51** | **0.39 / 0.32** | **99%** | 0.54 / 0.46 | 0.31 | 0.71 | 11.82 |
+| GC and GO at 8x (GC picks), GC after | solved | 0.55 / 0.51 | 0.39 / 0.32 | 99% | 0.54 / 0.46 | 0.31 | 0.71 | 11.82 |
+| **the same, 20 generations at 2x (default; table above)** | solved | **0.54 / 0.50** | **0.40 / 0.33** | **100%** | 0.54 / 0.50 | 0.35 | 0.73 | **10.21** |
 | GO (session 11) | known | 0.48 / 0.82 | 0.18 / 0.27 | 97% | 0.31 / 0.49 | 0.29 | 0.84 | 7.60 (session 11) |
 | GC | known | 0.67 / 0.64 | 0.16 / 0.17 | 97% | 0.26 / 0.32 | 0.17 | 0.57 | 6.65 |
-| **GC and GO at 8x, GC after (default)** | known | **0.31 / 0.38** | **0.16 / 0.17** | **99%** | 0.28 / 0.32 | **0.17** | 0.58 | 6.87 |
+| GC and GO at 8x, GC after, 30 generations at 2x | known | 0.31 / 0.38 | 0.16 / 0.17 | 99% | 0.28 / 0.32 | 0.17 | 0.58 | 6.87 |
 
-The failure left in both is case_037's fragment 23 (15 mL; 2.4 mm / 5.3 deg solved, flagged unreliable).
+With 30 generations at 2x the failure left was case_037's fragment 23 (15 mL; 2.4 mm / 5.3 deg solved,
+flagged unreliable); with 20 it lands inside 5 deg, which is chance at that margin. The known-geometry
+bench (`registration_known_geometry.md`) ran with 30 generations at 2x, before that change.
 With the geometry known, fragments of 50 mL and more now turn to 0.17 deg; with it solved, 0.31 deg, the
 geometry's own error (0.3 mm reprojection) being the rest. Translation moved little: GC's median is 0.39
 mm against GO's 0.37, its successes' mean 0.54 against 0.47. The mean of the two scores did worse than
@@ -147,6 +150,11 @@ the second search at 8x adds 0.56 s (11.26 -> 11.82 s in the bench runs). The ma
 session than in session 11: the same cases took 10% more CPU in the first GC run than in session 11's GO
 run, of which the kernel explains 2-3%. Where the time goes (case 1, 3 bodies, GC alone): of 10.6 s in
 `register`, 4.5 s splatting and 3.4 s in the GO / GC kernel; 4.9 s of it is the geometry step.
+
+**20 generations at the 2x level** (was 30; every search ran its full count, the fitness tolerance never
+stopped one). Interleaved A/B on 6 cases: 9.74 -> 8.65 s wall, 17.8 -> 15.6 CPU s. The 40-case run: the
+fragments as before within noise (0.54 / 0.50, 100% against 0.55 / 0.51, 99%); the geometry's reprojection
+0.34 mm against 0.30. The run's first case compiled the kernels (13.6 s).
 
 ## Session 11: how the simulator moved a fragment, and the rim on every body
 

@@ -48,6 +48,40 @@ REAL_CT_DIR = REPO.parent / "shared" / "data" / "pelvic-fracture-ct"
 
 # Hand-written notes of past runs, newest first; the report carries them below its table.
 NOTES = """
+## 2026-12-16, session 12: thin bone taken back after the solve (reclaim_mm = 6)
+
+Where the Hausdorff distance comes from (cases 0-3, CMF, the farthest error voxel of each fragment): for
+most fragments a miss of the segmentation, 3-8 mm from its surface, in voxels of 180-600 HU that the truth
+holds and the segmentation calls background, in pieces of a few voxels: thin plates and tips of bone
+(a 1-2 voxel wing) that the regulariser shaves off, since a plate thinner than about 2 mm costs more
+boundary than its data term pays. Large swaps between touching fragments (6-13 mL) set it in the others
+(cases 2 and 3).
+
+So each label now takes back, after the solve, the background voxels that D1 (with the partial-volume rule)
+calls bone and that it alone reaches through such voxels within `reclaim_mm` (`grow_rim`, the mechanism of
+`rim_mm` with the stricter bone test). On the saved predictions of cases 0-2, 4 mm took the fragments'
+Hausdorff from 5.4-8.2 to 3.0-4.5 mm, 10 mm to 1.7-2.2 mm, but let the sacrum grow (3.0 -> 5.1 mm); 6 mm is
+the default. Test: a plate 2.4 mm thick standing 8 mm out of a fragment is 12% kept without, 100% with.
+
+The same 30 cases (v4), CMF, the bench run with `--option reclaim_mm=6.0` (its timing on a loaded machine;
+interleaved on cases 0-3: 11.3 s without, 12.7 s with, the step itself 0.9-1.2 s):
+
+| | before (session 11) | reclaim 6 mm |
+|---|---|---|
+| Dice, simulated, mean +- SD | 0.952 +- 0.055 | 0.955 +- 0.054 |
+| Hausdorff, simulated (mm) | 12.2 +- 12.9 | 11.2 +- 13.2 |
+| ... median per fragment; share <= 2 mm | 7.0; 6% | 5.1; 14% |
+| HD95 (mm) | 2.62 +- 4.88 | 2.58 +- 4.92 |
+| fragments better / worse (Hausdorff, of 140) | | 61 / 28 |
+| fragments better / worse (Dice) | | 89 / 6 |
+| success | 97% | 97% (case_017's within-bone contact) |
+| real CTs, mean; min | 0.914; 0.723 | **0.934; 0.770** |
+| real CTs with the annotators' 3 mm rim | 0.947; 0.764 | 0.956; 0.793 |
+
+Real 001: 0.770, 0.931, 0.974, 0.902 (was 0.723, 0.907, 0.962, 0.881); real 002: 0.934, 0.974, 0.968,
+0.973, 0.978 (was 0.909, 0.966, 0.947, 0.962, 0.973). The table at the top is the re-run with the new
+default.
+
 ## 2026-12-16, session 11: moved fragments carry their rim, not their neighbour (cache v4)
 
 The simulator used to paste a moved fragment with its mask dilated by one voxel and blurred. That paste
