@@ -381,7 +381,6 @@ class FixedView:
     background_scale: float = 0.0     # image / DRR units of the still bodies' DRR taken out of gx, gy
     moving_threshold: float = 0.0
     magnitude: np.ndarray | None = None  # of the fixed gradients (gx, gy are unit); None: 1
-    similarity: str = "go"            # what :func:`similarity` scores: "go", "gc" or "go+gc"
 
     @cached_property
     def mask_pixels(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -392,6 +391,15 @@ class FixedView:
         magnitude = np.ones(len(rows)) if self.magnitude is None else self.magnitude[rows, cols]
         return (rows.astype(np.int64), cols.astype(np.int64), self.gx[rows, cols].astype(np.float32),
                 self.gy[rows, cols].astype(np.float32), magnitude.astype(np.float32))
+
+    @cached_property
+    def fixed_statistics(self) -> tuple[int, float, float]:
+        """Count, sum and variance x count of the fixed gradient components (magnitude x unit gx, gy
+        at the mask's pixels) that GC correlates with the DRR's."""
+        _, _, gx, gy, magnitude = self.mask_pixels
+        a = np.concatenate([gx * magnitude, gy * magnitude]).astype(np.float64)
+        count = max(len(a), 1)
+        return count, float(a.sum()), max(float(np.sum(a ** 2) - a.sum() ** 2 / count), 0.0)
 
     def projection(self, geometry: CArmGeometry | None = None) -> np.ndarray:
         """The 3x4 projection of ``geometry`` (default: this view's) onto the ROI's pixels."""
@@ -437,15 +445,14 @@ def _in_window(image: np.ndarray, pad: int, operation) -> np.ndarray:
 
 
 def prepare_view(binned: np.ndarray, geometry: CArmGeometry, level: Level, settings: RegistrationSettings,
-                 moving: list[Body], poses: np.ndarray, still: list[Body] = (), hidden: list[Body] = (),
-                 similarity: str = "go") -> FixedView | None:
+                 moving: list[Body], poses: np.ndarray, still: list[Body] = (), hidden: list[Body] = ()
+                 ) -> FixedView | None:
     """Prepare one view for GO at one level (None if the ``moving`` bodies project outside this
     detector). ``binned``: the fluoroscopy image binned by ``level.downsample`` (:func:`bin_pixels`,
     made once per level by :func:`image_pyramid`); ``geometry``: its full-resolution C-arm geometry.
     ``moving`` bodies start at ``poses`` (B, 4, 4) and are optimised; ``still`` bodies stay where they
     are (identity) and form the DRR background; ``hidden`` bodies are somewhere unknown near their CT
-    pose, so the pixels around them are left out of the mask. ``similarity``: what the view scores
-    (:func:`similarity`).
+    pose, so the pixels around them are left out of the mask.
 
     The mask (GO's denominator) holds the pixels within ``margin_mm`` of the moving bodies' footprint,
     away from the hidden ones, whose fixed gradient magnitude is above the ``fixed_percentile``
@@ -480,7 +487,7 @@ def prepare_view(binned: np.ndarray, geometry: CArmGeometry, level: Level, setti
     gx, gy = _gradients(window, sigma)
     roi = (slice(r0 - w_r0, r1 - w_r0), slice(c0 - w_c0, c1 - w_c0))
     gx, gy, region = gx[roi], gy[roi], region[r0:r1, c0:c1]
-    view = FixedView(coarse, (c0, r0), (r1 - r0, c1 - c0), sigma, gx, gy, region, similarity=similarity)
+    view = FixedView(coarse, (c0, r0), (r1 - r0, c1 - c0), sigma, gx, gy, region)
     if still:
         background = splat_drrs(list(still), np.tile(np.eye(4), (1, len(still), 1, 1)), view.projection(),
                                 view.shape, coarse.pixel_size)[0]
@@ -522,10 +529,10 @@ def gradient_correlation(view: FixedView, drrs: np.ndarray) -> np.ndarray:
     return _similarities(view, drrs)[1]
 
 
-def similarity(view: FixedView, drrs: np.ndarray) -> np.ndarray:
-    """The score (K,) ``view.similarity`` names: GO, GC or their mean ("go+gc")."""
+def similarity(view: FixedView, drrs: np.ndarray, measure: str = "go") -> np.ndarray:
+    """The score (K,) ``measure`` names: GO ("go"), GC ("gc") or their mean ("go+gc")."""
     go, gc = _similarities(view, drrs)
-    return {"go": go, "gc": gc, "go+gc": 0.5 * (go + gc)}[view.similarity]
+    return {"go": go, "gc": gc, "go+gc": 0.5 * (go + gc)}[measure]
 
 
 def _similarities(view: FixedView, drrs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -537,13 +544,11 @@ def _similarities(view: FixedView, drrs: np.ndarray) -> tuple[np.ndarray, np.nda
     go, moving = np.zeros(len(drrs)), np.zeros((len(drrs), 3))
     _similarity_kernel(np.ascontiguousarray(drrs, dtype=np.float32), smooth, derivative, rows, cols, fixed_gx,
                        fixed_gy, magnitude, np.float32(view.moving_threshold ** 2), go, moving)
-    # GC from the sums: fixed components a = magnitude x unit gradient, moving b; 2n values each
-    a = np.concatenate([fixed_gx * magnitude, fixed_gy * magnitude]).astype(np.float64)
-    count = max(len(a), 1)
+    # GC from the sums of the DRR's components b against the fixed ones a (2n values each)
+    count, sum_a, variance_a = view.fixed_statistics
     sum_b, sum_bb, sum_ab = moving.T
-    covariance = sum_ab - a.sum() * sum_b / count
+    covariance = sum_ab - sum_a * sum_b / count
     variance_b = np.maximum(sum_bb - sum_b ** 2 / count, 0.0)
-    variance_a = max(float(np.sum(a ** 2) - a.sum() ** 2 / count), 0.0)
     gc = np.where(variance_b > 0, covariance / np.sqrt(np.maximum(variance_a * variance_b, 1e-300)), 0.0)
     return go / max(len(rows), 1), gc
 
@@ -621,10 +626,10 @@ def _similarity_kernel(drrs, smooth, derivative, rows, cols, fixed_gx, fixed_gy,
 
 
 def _score(views: list[FixedView], bodies: list[Body] | PackedSamples, poses: np.ndarray, projections,
-           chunk: int) -> np.ndarray:
-    """Mean similarity (each view's :func:`similarity`) over ``views`` of candidates ``poses`` (K, B, 4, 4);
-    ``projections``: per view (3, 4) or
-    (K, 3, 4). Candidates are rendered ``chunk`` at a time to bound memory."""
+           chunk: int, measure: str = "go") -> np.ndarray:
+    """Mean :func:`similarity` ``measure`` over ``views`` of candidates ``poses`` (K, B, 4, 4);
+    ``projections``: per view (3, 4) or (K, 3, 4). Candidates are rendered ``chunk`` at a time to bound
+    memory."""
     packed = bodies if isinstance(bodies, PackedSamples) else pack_samples(bodies)
     score = np.zeros(poses.shape[0])
     for view, projection in zip(views, projections):
@@ -632,7 +637,7 @@ def _score(views: list[FixedView], bodies: list[Body] | PackedSamples, poses: np
         for start in range(0, poses.shape[0], chunk):
             part = slice(start, start + chunk)
             drrs = splat_drrs(packed, poses[part], projection[part], view.shape, view.geometry.pixel_size)
-            score[part] += similarity(view, drrs)
+            score[part] += similarity(view, drrs, measure)
     return score / len(views)
 
 
@@ -692,10 +697,10 @@ def _rigid_stds(count: int, sigma_mm: float, sigma_deg: float) -> list[float]:
 
 def solve_rigid(views: list[FixedView], bodies: list[Body], initial: np.ndarray, level: Level,
                 settings: RegistrationSettings, sigma_mm: float, sigma_deg: float, seed: int, bound=None,
-                obstacles: Obstacles | None = None):
+                obstacles: Obstacles | None = None, measure: str = "go"):
     """Jointly optimise the rigid poses of ``bodies`` (starting at ``initial`` (B, 4, 4)), each a
-    rotation about its current centroid then a translation, for the mean similarity over ``views``
-    less :func:`penalties` (``bound``, ``obstacles``). Returns poses (B, 4, 4), final objective,
+    rotation about its current centroid then a translation, for the mean :func:`similarity` ``measure``
+    over ``views`` less :func:`penalties` (``bound``, ``obstacles``). Returns poses (B, 4, 4), final objective,
     starting objective."""
     count = len(bodies)
     centers = [apply_transform(initial[b], bodies[b].centroid)[0] for b in range(count)]
@@ -710,8 +715,8 @@ def solve_rigid(views: list[FixedView], bodies: list[Body], initial: np.ndarray,
 
     def objective(x):
         poses = poses_of(x)
-        return -_score(views, packed, poses, projections, settings.chunk) + penalties(poses, bodies, settings,
-                                                                                      bound, obstacles)
+        return -_score(views, packed, poses, projections, settings.chunk, measure) + penalties(
+            poses, bodies, settings, bound, obstacles)
 
     best, value, start = cma_minimise(objective, 6 * count, _rigid_stds(count, sigma_mm, sigma_deg),
                                       level.population, level.max_generations, seed)
@@ -882,12 +887,12 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
             if number < settings.joint_levels:
                 with timer.stage(f"bodies jointly, {level.downsample}x"):
                     fixed = _seen([prepare_view(pyramid[level.downsample], geometries[k], level, settings, bodies,
-                                                poses, still, similarity=settings.searches_at(number)[0])
-                                   for k, pyramid in enumerate(pyramids)])
+                                                poses, still) for k, pyramid in enumerate(pyramids)])
                     if not fixed:
                         continue
                     poses, after, before = solve_rigid(fixed, bodies, poses, level, settings, level.sigma_mm,
-                                                       level.sigma_deg, seed, bound)
+                                                       level.sigma_deg, seed, bound,
+                                                       measure=settings.searches_at(number)[0])
                     result.scores[f"bodies_{level.downsample}x"] = (before, after)
                 continue
             with timer.stage(f"each body, {level.downsample}x"):
@@ -895,8 +900,7 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
                     current = dict(zip(moving, poses))
                     others = _others(sample, reference, moving, current, moving[index], level.sample_mm)
                     fixed = _seen([prepare_view(pyramid[level.downsample], geometries[k], level, settings,
-                                                [bodies[index]], poses[index][None], others,
-                                                similarity=settings.searches_at(number)[0])
+                                                [bodies[index]], poses[index][None], others)
                                    for k, pyramid in enumerate(pyramids)])
                     if not fixed:  # outside every detector: left where it was, flagged below
                         continue
@@ -905,12 +909,13 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
                                                      max(level.sample_mm, 2.0))) if settings.overlap_weight else None
                     # a search per similarity of the level; the first one's objective picks among them
                     searches = settings.searches_at(number)
-                    solved = [solve_rigid([replace(view, similarity=similarity) for view in fixed], [bodies[index]],
-                                          poses[index][None], level, settings, level.sigma_mm, level.sigma_deg,
-                                          seed + index, bound, obstacles) for similarity in searches]
+                    solved = [solve_rigid(fixed, [bodies[index]], poses[index][None], level, settings,
+                                          level.sigma_mm, level.sigma_deg, seed + index, bound, obstacles, measure)
+                              for measure in searches]
                     found = np.stack([pose for pose, _, _ in solved])
                     values = _score(fixed, [bodies[index]], found, [view.projection() for view in fixed],
-                                    settings.chunk) - penalties(found, [bodies[index]], settings, bound, obstacles)
+                                    settings.chunk, searches[0]) - penalties(found, [bodies[index]], settings,
+                                                                             bound, obstacles)
                     pose, after, before = found[int(np.argmax(values))], float(np.max(values)), solved[0][2]
                     poses[index] = pose[0]
                     result.scores[f"body_{moving[index]}_{level.downsample}x"] = (before, after)

@@ -209,13 +209,13 @@ def test_fused_gradient_orientation_equals_the_scipy_formula():
     view = reg.FixedView(None, (0, 0), mask.shape, sigma, fixed[0], fixed[1], mask, moving_threshold=threshold)
     np.testing.assert_allclose(reg.gradient_orientation(view, drrs), expected, atol=2e-6)
     # gradient correlation: numpy's correlation coefficient of the fixed gradients (unit x magnitude) and the DRR's
-    view.magnitude = rng.uniform(0.5, 2.0, mask.shape)
-    fixed_components = np.concatenate([fixed[0][mask] * view.magnitude[mask], fixed[1][mask] * view.magnitude[mask]])
+    magnitude = rng.uniform(0.5, 2.0, mask.shape)
+    view = reg.FixedView(None, (0, 0), mask.shape, sigma, fixed[0], fixed[1], mask, moving_threshold=threshold,
+                         magnitude=magnitude)
+    fixed_components = np.concatenate([fixed[0][mask] * magnitude[mask], fixed[1][mask] * magnitude[mask]])
     expected_gc = [np.corrcoef(fixed_components, np.concatenate([x, y]))[0, 1] for x, y in zip(gx, gy)]
-    del view.mask_pixels  # the magnitude changed after the first call
     np.testing.assert_allclose(reg.gradient_correlation(view, drrs), expected_gc, atol=1e-4)
-    view.similarity = "go+gc"
-    np.testing.assert_allclose(reg.similarity(view, drrs), 0.5 * (expected + np.array(expected_gc)), atol=1e-4)
+    np.testing.assert_allclose(reg.similarity(view, drrs, "go+gc"), 0.5 * (expected + np.array(expected_gc)), atol=1e-4)
 
 
 def test_window_operations_equal_the_whole_images():
