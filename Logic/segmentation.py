@@ -814,9 +814,10 @@ def solve_band(free: np.ndarray, fixed: np.ndarray, candidates, costs, g: np.nda
 
 
 def cmf_segment_array(ct: np.ndarray, spacing, seeds_kji: dict, model: IntensityModel,
-                      params: CMFParameters = CMFParameters(), timer: StageTimer | None = None) -> tuple:
+                      params: CMFParameters = CMFParameters(), timer: StageTimer | None = None,
+                      probability: np.ndarray | None = None) -> tuple:
     """Label array of ``ct`` ([z, y, x] HU, spacing (x, y, z) mm) from seed voxels ``{label: (k, 3)}``:
-    ``(labels uint8, info)``.
+    ``(labels uint8, info)``. ``probability``: :func:`data_probability` of ``ct``, if the caller has it.
 
     With ``bones_first`` (and fragments of more than one bone, one of them broken) in two stages, as the
     geodesic's window must differ between them: first the bones, each seeded with all its fragments'
@@ -831,11 +832,11 @@ def cmf_segment_array(ct: np.ndarray, spacing, seeds_kji: dict, model: Intensity
     for label in seeds_kji:
         bones.setdefault((int(label) - 1) // 10 + 1, []).append(label)
     if not params.bones_first or len(bones) < 2 or len(bones) == len(seeds_kji):
-        return cmf_solve(ct, spacing, seeds_kji, model, params, timer)
+        return cmf_solve(ct, spacing, seeds_kji, model, params, timer, probability=probability)
     bone_seeds = {bone: np.concatenate([seeds_kji[label] for label in labels]) for bone, labels in bones.items()}
     # the stages' seconds add up over the bones and the fragments solves
     bone_map, info = cmf_solve(ct, spacing, bone_seeds, model, params, timer, params.bone_seed_release_mm,
-                               params.bone_competition, params.bone_fine_barriers)
+                               params.bone_competition, params.bone_fine_barriers, probability)
     info = {"bones_" + k: v for k, v in info.items()}
     result = np.zeros(ct.shape, np.uint8)
     tissue = np.float32(model.soft_tissue[1])
@@ -860,10 +861,11 @@ def cmf_segment_array(ct: np.ndarray, spacing, seeds_kji: dict, model: Intensity
 
 def cmf_solve(ct: np.ndarray, spacing, seeds_kji: dict, model: IntensityModel, params: CMFParameters,
               timer: StageTimer | None = None, release_mm: float | None = None, competition: float = 0.0,
-              fine_barriers: bool = False) -> tuple:
+              fine_barriers: bool = False, probability: np.ndarray | None = None) -> tuple:
     """One N-label CMF solve of all ``seeds_kji`` labels at once (``release_mm``: see
     :func:`seed_distances`; ``competition``: see :func:`seed_costs`; ``fine_barriers``: the coarse
-    geodesic takes each block's dearest fine local cost, see ``fine`` in :func:`seed_distances`).
+    geodesic takes each block's dearest fine local cost, see ``fine`` in :func:`seed_distances`;
+    ``probability``: :func:`data_probability` of ``ct``, if the caller has it).
 
     Coarse to fine. On a grid of about ``coarse_mm`` the geodesic distances are computed and the
     N-label problem is solved wherever labels compete: every fragment whose T is within
@@ -879,7 +881,8 @@ def cmf_solve(ct: np.ndarray, spacing, seeds_kji: dict, model: IntensityModel, p
     table = bone_probability_table(model)
     hard = hard_seeds(ct, seeds_kji, model)
     with timer.stage("features"):
-        probability = data_probability(ct, model, params, table)
+        if probability is None:
+            probability = data_probability(ct, model, params, table)
         g = edge_weight(gradient_magnitude(ct, spacing, params.gradient_sigma_mm), params.gradient_scale)
         if two_levels:
             coarse_spacing = spacing * np.array(factors[::-1])
@@ -1209,10 +1212,12 @@ def segment(ct: sitk.Image, seeds: dict, method: str = "cmf", **options) -> Segm
     if method == "cmf":
         if params.adapt_intensity:
             model = adapt_to_seeds(model, crop, local, spacing)
-        labels, info = cmf_segment_array(crop, spacing, local, model, params, timer)
+        with timer.stage("features"):  # D1 of the whole crop: the first solve's and the reclaim's
+            probability = data_probability(crop, model, params)
+        labels, info = cmf_segment_array(crop, spacing, local, model, params, timer, probability)
         if params.reclaim_mm:  # the thin plates and tips of bone the regulariser shaved off
             with timer.stage("reclaim"):
-                grow_rim(labels, data_probability(crop, model, params) > 0.5, spacing, params.reclaim_mm)
+                grow_rim(labels, probability > 0.5, spacing, params.reclaim_mm)
         if params.rim_mm:
             with timer.stage("rim"):
                 grow_rim(labels, bone_probability(crop, model) > 0.5, spacing, params.rim_mm)
