@@ -337,8 +337,8 @@ def check_label_map(labels: sitk.Image, name: str = "label map") -> np.ndarray:
         if not np.all(np.isfinite(array)) or np.any(array != np.round(array)):
             raise InputError(f"{name}: not a label map (non-integer voxel values; is it a CT?)")
         array = array.astype(np.int32)
-    outside = sorted(int(v) for v in np.unique(array) if v < 0 or v > MAX_LABEL)
-    if outside:
+    if array.min() < 0 or array.max() > MAX_LABEL:  # the values themselves only for the message
+        outside = sorted(int(v) for v in np.unique(array) if v < 0 or v > MAX_LABEL)
         shown = ", ".join(map(str, outside[:5])) + (" ..." if len(outside) > 5 else "")
         raise InputError(f"{name}: labels {shown} are outside the PENGWIN ranges 1-10, 11-20, 21-30")
     if not np.any(array):

@@ -124,7 +124,7 @@ class RegistrationSettings:
     motion only); ``known_geometry``: the views' geometries are exact (a calibrated or tracked C-arm), so
     step 1 only scores the reference bodies at them; a fragment is ``reliable`` when its own final GO is at least ``reliable_go`` and not
     below its starting GO, and its motion is inside 90% of the bound. The first ``joint_levels`` levels
-    solve all moving bodies jointly, the others each body on its own. Each body's motion from its
+    solve all moving bodies jointly, the others (at least the last) each body on its own. Each body's motion from its
     preoperative pose is confined to ``max_translation_mm`` / ``max_rotation_deg`` (a penalty outside;
     the range of intraoperative motion), so a fragment cannot drift onto a look-alike pose far away. Fragments
     do not pass through each other or the still bones: a body solved on its own pays ``overlap_weight``
@@ -152,6 +152,11 @@ class RegistrationSettings:
     body_searches: tuple = (("gc", "go"), ("gc",))
     chunk: int = 25
     seed: int = 0
+
+    def __post_init__(self):
+        if not 0 <= self.joint_levels < len(self.levels):  # the last level's own views judge each body
+            raise ValueError(f"joint_levels {self.joint_levels}: must leave the last of the {len(self.levels)} "
+                             "levels to each body on its own")
 
     def searches_at(self, number: int) -> tuple:
         """The similarities the bodies are searched with at level ``number`` (0 = coarsest)."""
@@ -234,7 +239,9 @@ class Sampler:
     def __init__(self, labels: sitk.Image, ct: sitk.Image | None = None):
         self.labels, self.ct, self.cache, self.voxels = labels, ct, {}, {}
         # each label's bounding box, found in one pass, so a body is looked for only where it is
-        self.boxes = dict(enumerate(ndimage.find_objects(sitk.GetArrayViewFromImage(labels)), start=1))
+        self.boxes = {label: box for label, box in enumerate(ndimage.find_objects(sitk.GetArrayViewFromImage(labels)),
+                                                             start=1) if box is not None}
+        self.present = sorted(self.boxes)  # the labels in the map
 
     def __call__(self, values, spacing_mm: float, label: int | None = None, weighted: bool = True,
                  rim: bool = True) -> Body:
@@ -242,7 +249,7 @@ class Sampler:
         key = (values, float(spacing_mm), label, weighted, rim)
         if key not in self.cache:
             if (values, weighted, rim) not in self.voxels:
-                boxes = [self.boxes[v] for v in values if self.boxes.get(v) is not None]
+                boxes = [self.boxes[v] for v in values if v in self.boxes]
                 within = tuple(slice(min(b[a].start for b in boxes), max(b[a].stop for b in boxes))
                                for a in range(3)) if boxes else None
                 self.voxels[values, weighted, rim] = body_voxels(self.labels, values, self.ct if weighted else None,
@@ -860,14 +867,14 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
     started at its preoperative pose (module doc). ``ct``: CT-weighted DRRs (else binary). ``sample``:
     a :class:`Sampler` of ``labels`` and ``ct`` to share the bodies' samples with the caller."""
     _check_views(views)
-    present = sorted(int(v) for v in np.unique(sitk.GetArrayFromImage(labels)) if v)
+    sample = sample or Sampler(labels, ct)
+    present = sample.present
     reference = [v for v in present if v in set(reference_labels)]
     if not reference:
         raise InputError(f"no reference fragment among {present} (reference labels {sorted(reference_labels)})")
     moving = [v for v in present if v not in reference]
     timer = StageTimer()
     result = RegistrationResult([], {v: np.eye(4) for v in present}, {v: True for v in present})
-    sample = sample or Sampler(labels, ct)
     pyramids = [image_pyramid(image, settings) for image, _ in views]
     geometries = solve_geometries(sample, pyramids, [g for _, g in views], reference, moving, settings, timer,
                                   result.scores)
@@ -919,10 +926,13 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
                     pose, after, before = found[int(np.argmax(values))], float(np.max(values)), solved[0][2]
                     poses[index] = pose[0]
                     result.scores[f"body_{moving[index]}_{level.downsample}x"] = (before, after)
+                    if number == len(settings.levels) - 1:  # the reliability check's GO, in the same views
+                        start, final = _score(fixed, [bodies[index]], np.stack([np.eye(4), pose[0]])[:, None],
+                                              [view.projection() for view in fixed], settings.chunk)
+                        result.scores[f"fragment_{moving[index]}"] = (float(start), float(final))
         for index, label in enumerate(moving):
             result.poses[label] = poses[index]
-        with timer.stage("reliability"):
-            _judge_fragments(result, sample, pyramids, moving, reference, settings)
+        _judge_fragments(result, {label: body for label, body in zip(moving, bodies)}, settings)
     for label in moving:  # a reference bone keeps its known pose even if it is out of view
         if not _projects_inside(sample([label], 4.0, label, weighted=False), result.poses[label], geometries):
             result.warnings.append(f"fragment {label} projects outside every detector")
@@ -955,26 +965,20 @@ def _others(sample: Sampler, reference, moving, poses: dict, label: int, spacing
                                               if v != label]
 
 
-def _judge_fragments(result: RegistrationResult, sample: Sampler, pyramids, moving, reference, settings) -> None:
-    """Per moving fragment: its own GO (mask around its footprint, the others as background) at its
-    start and final pose over all views; reliable when final >= ``reliable_go`` and >= start."""
-    level = settings.levels[-1]
-    bodies = {v: sample([v], level.sample_mm, v) for v in moving}
-    for label in moving:
-        still = _others(sample, reference, moving, result.poses, label, level.sample_mm)
-        candidates = np.stack([np.eye(4), result.poses[label]])[:, None]
-        fixed = _seen([prepare_view(pyramid[level.downsample], result.geometries[k], level, settings,
-                                    [bodies[label]], result.poses[label][None], still)
-                       for k, pyramid in enumerate(pyramids)])
-        if not fixed:
+def _judge_fragments(result: RegistrationResult, bodies: dict, settings) -> None:
+    """Per moving fragment (``bodies``: label -> :class:`Body`): reliable when its own GO (scores
+    ``fragment_LABEL``: at its start and final pose, in the views of its last-level search: mask around
+    its footprint, the others as background) ends at least ``reliable_go`` and no lower than it started,
+    and its motion stays inside 90% of the bound. A fragment without that score was in no view."""
+    for label, body in bodies.items():
+        if f"fragment_{label}" not in result.scores:
             result.reliable[label] = False
             continue
-        start, final = _score(fixed, [bodies[label]], candidates, [f.projection() for f in fixed], settings.chunk)
-        result.scores[f"fragment_{label}"] = (float(start), float(final))
+        start, final = result.scores[f"fragment_{label}"]
         if final < settings.reliable_go or final < start:
             result.reliable[label] = False
             result.warnings.append(f"fragment {label}: registration unreliable (GO {start:.3f} -> {final:.3f})")
-        motion = transform_error(result.poses[label], bodies[label].centroid)
+        motion = transform_error(result.poses[label], body.centroid)
         if motion["translation_mm"] > 0.9 * settings.max_translation_mm or \
                 motion["rotation_deg"] > 0.9 * settings.max_rotation_deg:
             result.reliable[label] = False
@@ -1183,13 +1187,13 @@ def register_files(labels_path, views, out_dir, plan_dir=None, ct_path=None, ove
         ct = io.read_image(ct_path)
         io.check_same_grid(ct, labels, str(ct_path), str(labels_path))
     plan = read_plan(plan_dir) if plan_dir is not None else None
-    present = sorted(int(v) for v in np.unique(sitk.GetArrayFromImage(labels)) if v)
+    sample = Sampler(labels, ct)
+    present = sample.present
     if reference is None:
         reference = reference_fragments(present, plan)
     elif not set(reference) & set(present):
         raise InputError(f"reference fragments {sorted(reference)}: none is in {labels_path}")
     reference = sorted(set(reference) & set(present))
-    sample = Sampler(labels, ct)
     result = register(labels, [(image, geometry) for _, image, geometry in loaded], reference, ct, settings, sample)
     for warning in result.warnings:
         log.warning("%s: %s", labels_path, warning)

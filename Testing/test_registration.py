@@ -430,3 +430,32 @@ def test_registration_error_splits_in_and_out_of_plane():
     assert error["translation_mm"] == pytest.approx(5.0)
     assert error["views"][0]["out_of_plane_mm"] == pytest.approx(4.0)
     assert error["views"][0]["in_plane_mm"] == pytest.approx(3.0)
+
+
+def test_a_fragment_the_images_do_not_show_is_flagged_unreliable(scene):
+    """Fluoroscopy of the still bones only: the search finds nothing to explain for the fragment, so its
+    own GO ends below the threshold and the registration says so rather than reporting a pose."""
+    labels, truths = scene["labels"], scene["truths"]
+    still = sitk.Cast((labels > 0) & (labels != 21), sitk.sitkFloat32) * reg.BONE_ATTENUATION
+    rng = np.random.default_rng(1)
+    images = [simulate_fluoroscopy(line_integrals(still, true, 2.0) + 1.0, 1e5, rng) for true in truths]
+    result = reg.register(labels, list(zip(images, truths)), [1, 11], None, replace(FAST, known_geometry=True))
+    assert result.reliable[1] and result.reliable[11]
+    start, final = result.scores["fragment_21"]
+    assert final < FAST.reliable_go and not result.reliable[21], (start, final)
+    assert any(w.startswith("fragment 21: registration unreliable") for w in result.warnings)
+
+
+def test_reliability_needs_a_good_final_score_above_the_start_and_inside_the_bound():
+    settings = reg.RegistrationSettings()
+    bodies = {label: reg.Body(label, np.zeros((1, 3), np.float32), np.ones(1, np.float32), np.zeros(3))
+              for label in (21, 22, 23, 24, 25)}
+    far = np.eye(4)
+    far[:3, 3] = [0.95 * settings.max_translation_mm, 0.0, 0.0]
+    result = reg.RegistrationResult([], {21: np.eye(4), 22: np.eye(4), 23: np.eye(4), 24: np.eye(4), 25: far},
+                                    dict.fromkeys(bodies, True),
+                                    scores={"fragment_21": (0.25, 0.15), "fragment_22": (0.35, 0.30),
+                                            "fragment_23": (0.10, 0.40), "fragment_25": (0.10, 0.40)})
+    reg._judge_fragments(result, bodies, settings)
+    # 21 ends too low, 22 ends lower than it started, 24 was in no view, 25 sits at the motion bound
+    assert result.reliable == {21: False, 22: False, 23: True, 24: False, 25: False}
