@@ -89,6 +89,51 @@ def run_case(folder: Path, settings: RegistrationSettings, names=("ap", "inlet")
 
 
 NOTES = """
+## Session 13: the reliability check reuses the last level's views; why the small fragments turn
+
+**Time.** The reliability check prepared every view again for each fragment (0.3-0.9 s per case). It now
+scores each fragment's GO, at its start and its found pose, in the views its last-level search was made
+in: same mask and the same background, except that the fragments solved after it at that level are at
+their previous level's pose (within about 1 mm). `register_files` and `check_label_map` no longer take
+`np.unique` of the label map three times (the `Sampler`'s label boxes give the labels present). Poses are
+identical; the flags' GO moved by at most 0.008 (cases 8, 20, 35, 37). Interleaved A/B on 6 cases: 8.10
+-> 7.19 s wall, 14.7 -> 13.1 CPU s. The 40-case run (table above): the same errors to the last digit,
+7.62 s wall against 10.21 s in session 12. The rest of that difference is the machine: session 12's
+cases 0-11 took 9.75 s, and this session the unchanged search on the same cases 8.2 s.
+
+**Small fragments: convergence and bias.** With the geometry known, along the line from the pose found to
+the truth GC still rises for three of four of the worst small fragments (case_019 fragment 13, 32 mL:
+0.8926 at the found pose, 1.26 deg off, 0.8990 at the truth; case_020 fragment 22: 0.6212 / 0.6234;
+case_016 fragment 22: 0.9550 / 0.9558), and in one it falls (case_025 fragment 13, 13 mL). A second
+last-level search started from the found pose reaches 0.25-0.72 deg for case_019's fragment (GC
+0.8975-0.8993), and from the truth 0.14-0.34 deg: the single search had not converged. For case_020's
+fragment GC peaks about 1 deg from the truth (0.630 against 0.623 at it): a bias of the objective. On the
+whole bench neither helps much (cases 0-11, 30 fragments, solved geometry, mean mm / deg):
+
+| variant (dev monkeypatches) | mean | median | >= 50 mL deg | < 50 mL deg | geometry mm |
+|---|---|---|---|---|---|
+| default (table above) | 0.51 / 0.47 | 0.35 / 0.31 | 0.31 | 0.76 | 0.38 |
+| each body's rotation step at 4x and 2x at least sigma_mm / its radius of gyration (at most 4x) | 0.52 / 0.43 | 0.41 / 0.28 | 0.27 | 0.71 | 0.38 |
+| the same, on cases 12-39 (70 fragments; default 0.55 / 0.50) | 0.56 / 0.49 | 0.37 / 0.35 | 0.35 | 0.72 | 0.33 |
+| the same, with a second 2x search from the first's result (the better kept) | 0.48 / 0.44 | 0.39 / 0.32 | 0.29 | 0.69 | 0.38 |
+| the same, 40 generations at 2x for the bodies | 0.53 / 0.43 | 0.43 / 0.30 | 0.27 | 0.70 | 0.38 |
+| the same, 40 generations at 2x for the geometry | 0.43 / 0.45 | 0.36 / 0.31 | 0.29 | 0.74 | 0.32 |
+| the same, 40 generations at 2x for both (9.6 s) | 0.45 / 0.40 | 0.40 / 0.30 | 0.26 | 0.65 | 0.32 |
+| 40 generations at 2x for both, default rotation step (10.3 s) | 0.48 / 0.43 | 0.41 / 0.30 | 0.28 | 0.70 | 0.32 |
+| the CMA-ES mean instead of the best candidate, every search | 0.54 / 0.53 | 0.41 / 0.30 | 0.34 | 0.86 | 0.33 |
+| the same, the geometry only | 0.53 / 0.47 | 0.39 / 0.36 | 0.34 | 0.71 | 0.33 |
+| a quadratic fitted to 60 candidates around the best, its minimum taken if better (2 rounds) | 0.51 / 0.48 | 0.38 / 0.35 | 0.31 | 0.77 | 0.38 |
+| the same, its minimum always taken | 0.88 / 0.68 | 0.70 / 0.48 | 0.49 | 1.01 | 0.49 |
+
+The size-matched rotation step gains 0.02-0.04 deg, about the spread between halves of the bench; 40
+generations at 2x for the geometry and the bodies gain 0.04-0.07 deg for 2 s. None was adopted: the
+rotation goal (0.3 deg) needs the small fragments near 0.3 deg, and every variant leaves them at 0.65-0.75.
+The known-geometry bench, re-run with the 20 generations at 2x of session 12 (`registration_known_geometry.md`):
+0.36 / 0.43 deg (median 0.20 / 0.21), 99%, >= 50 mL 0.18 deg, < 50 mL 0.84 deg (successes 0.71), 5.39 s,
+against 0.31 / 0.38 with 30 generations (0.58 deg for the small successes): with the geometry known, the
+small fragments' searches are short of converging (case_002 fragment 12: 0.36 -> 2.06 deg), while with it
+solved the geometry's error hides that (0.55 / 0.51 -> 0.54 / 0.50).
+
 ## Session 12: gradient correlation for the bodies, and less work per view
 
 **Why GO failed on three small fragments.** In session 11 three fragments of 15-23 mL landed on look-alike
