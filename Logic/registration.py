@@ -932,7 +932,7 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
                         result.scores[f"fragment_{moving[index]}"] = (float(start), float(final))
         for index, label in enumerate(moving):
             result.poses[label] = poses[index]
-        _judge_fragments(result, {label: body for label, body in zip(moving, bodies)}, settings)
+        _judge_fragments(result, dict(zip(moving, bodies)), settings)  # the last level's bodies
     for label in moving:  # a reference bone keeps its known pose even if it is out of view
         if not _projects_inside(sample([label], 4.0, label, weighted=False), result.poses[label], geometries):
             result.warnings.append(f"fragment {label} projects outside every detector")
