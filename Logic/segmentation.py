@@ -40,14 +40,16 @@ bones press together (a sacroiliac joint, the symphysis) the dense ridge is the 
 border, while a contact between two fragments of one bone shows bare trabecular bone and a dense ridge
 there would trap a front. So when the seeds name fragments of more than one bone (PENGWIN labels: 1-10,
 11-20, 21-30 are one bone each) and some bone is broken, the bones are separated first, each seeded
-with all its fragments' seeds, under the wide window (a click on dense cortex starts its front from the
-bone around it, ``bone_seed_release_mm``) and with a competition term that keeps the nearer bone
-preferred where D2 has saturated (``bone_competition``). Then each broken bone's fragments are
+with all its fragments' seeds, under the wide window (each click starts its front from the bone around
+it, ``bone_seed_release_mm``, as a click on dense cortex or on the steep edge of the cortex could not
+leave it cheaply) and with a competition term that keeps the nearer bone preferred where D2 has
+saturated (``bone_competition``). Each coarse voxel of that geodesic takes the dearest local cost of its
+fine voxels (``bone_fine_barriers``): a 1 mm joint gap, or the ridge where a dislocated pubis presses on
+the other, nearly vanishes in a 2 mm block mean, and the bones stage then gave pieces of one bone to
+its neighbour across a sacroiliac joint or the symphysis, the largest Hausdorff distances of the
+benchmark (session 13, benchmarks/results/segmentation.md). Then each broken bone's fragments are
 separated inside that bone alone, under the window that stops at the trabecular mean (``bones_first``,
-:func:`cmf_segment_array`). Option ``bone_fine_barriers`` gives each coarse voxel of the bones stage's
-geodesic the dearest local cost of its fine voxels, as a 1 mm joint gap, or the ridge where a
-dislocated pubis presses on the other, nearly vanishes in a 2 mm block mean. It is off: it helps the
-simulated cases but lost real CT 001's sacrum and right innominate (benchmarks/results/segmentation.md).
+:func:`cmf_segment_array`).
 After the solve each label takes back the bone (by D1, partial-volume rule included) that it alone
 reaches within ``reclaim_mm`` (6 mm; :func:`grow_rim`): the thin plates and tips (a wing of the ilium,
 a spine of a fragment) that the regulariser shaved off, which set the Hausdorff distance of most
@@ -647,9 +649,9 @@ class CMFParameters:
     distance_scale_mm: float = 20.0    # L in D2 = 1 - exp(-T / L)
     distance_window_sd: float = 2.0    # I_w clipped at trabecular mean + this many trabecular SD
     bones_first: bool = True           # separate the bones (PENGWIN decades) first, then each bone's fragments
-    bone_seed_release_mm: float = 3.0  # bones stage: a seed above the window starts from the bone within this
+    bone_seed_release_mm: float = 3.0  # bones stage: a seed's front starts from the bone within this
     bone_competition: float = 0.5      # bones stage: a bone pays this x (1 - exp(-(T_n - T_min) / L))
-    bone_fine_barriers: bool = False   # bones stage: a coarse voxel's geodesic cost is its dearest fine voxel's
+    bone_fine_barriers: bool = True    # bones stage: a coarse voxel's geodesic cost is its dearest fine voxel's
     contest_margin_mm: float = np.inf  # a fragment competes where its T is within this of the nearest's
     max_edge: float = 8.0              # cap of the geodesic's exponent (local cost <= e^8)
     partial_volume_occupancy: float | None = 0.5  # bone fraction a surface voxel needs (None: off)
@@ -733,8 +735,11 @@ def seed_distances(ct: np.ndarray, spacing, seeds_kji: dict, probability: np.nda
     (gaps, fracture lines) and onto the dense ridge of a contact are dear, the cortex / trabecular
     transition inside a bone costs little. If a seed lies above that window (a click on dense cortex,
     which its front could not leave cheaply), the window stops at the trabecular mean instead - or, with
-    ``release_mm``, the window stays and that seed's front also starts from the bone-like voxels under the
-    window's top within ``release_mm`` of it. ``fine`` = (CT, spacing, block factors): the CT of which
+    ``release_mm``, the window stays and every seed's front also starts from the bone-like voxels under
+    the window's top within ``release_mm`` of it: a click on dense cortex, and a click on the steep edge
+    between cortex and marrow, whose front could not leave the edge cheaply either (real CT 001's one
+    click on its right innominate, 345 HU, reached one voxel within T < 80 mm at 1 mm, and the sacrum
+    took the bone). ``fine`` = (CT, spacing, block factors): the CT of which
     ``ct`` is the block mean; each block's local cost is then its dearest fine voxel's, so that a gap or a
     dense ridge thinner than a block stays a barrier. ``inf`` where the front does not reach (or beyond
     ``stop``)."""
@@ -742,15 +747,14 @@ def seed_distances(ct: np.ndarray, spacing, seeds_kji: dict, probability: np.nda
     high = model.trabecular[1] + params.distance_window_sd * model.trabecular[2]
     seed_hu = np.concatenate([ct[tuple(v.T)] for v in seeds_kji.values()])
     starts = dict(seeds_kji)
-    if np.any(seed_hu > high) and release_mm is None:
-        high = model.trabecular[1]  # a seed on the dense ridge could not leave it: the plain window
-    elif np.any(seed_hu > high):  # ... or it starts from the bone under the window's top around it
+    if release_mm is None:
+        if np.any(seed_hu > high):
+            high = model.trabecular[1]  # a seed on the dense ridge could not leave it: the plain window
+    else:  # every click is a spot on the bone: its front starts from the bone under the window's top there
         for label, voxels in seeds_kji.items():
-            dense = voxels[ct[tuple(voxels.T)] > high]
-            if len(dense):
-                ball = _ball_around(dense, release_mm, spacing, ct.shape)
-                ball = ball[(ct[tuple(ball.T)] <= high) & (probability[tuple(ball.T)] >= 0.1)]
-                starts[label] = np.unique(np.concatenate([voxels, ball]), axis=0)
+            ball = _ball_around(voxels, release_mm, spacing, ct.shape)
+            ball = ball[(ct[tuple(ball.T)] <= high) & (probability[tuple(ball.T)] >= 0.1)]
+            starts[label] = np.unique(np.concatenate([voxels, ball]), axis=0)
     if fine is None:
         exponent = _cost_exponent(ct, spacing, low, high, params)
     else:
@@ -822,8 +826,8 @@ def cmf_segment_array(ct: np.ndarray, spacing, seeds_kji: dict, model: Intensity
     With ``bones_first`` (and fragments of more than one bone, one of them broken) in two stages, as the
     geodesic's window must differ between them: first the bones, each seeded with all its fragments'
     seeds (PENGWIN labels: 1-10, 11-20, 21-30 are one bone each), under the wide window, so that the
-    dense ridge where two bones press together (a sacroiliac joint, the symphysis) is a barrier, a seed
-    on dense cortex starting its front from the bone within ``bone_seed_release_mm``; then each broken
+    dense ridge where two bones press together (a sacroiliac joint, the symphysis) is a barrier, each
+    seed starting its front from the bone within ``bone_seed_release_mm``; then each broken
     bone's fragments inside that bone alone (the CT outside it set to soft tissue), under the window that
     stops at the trabecular mean (``distance_window_sd`` = 0), where a contact between fragments of one
     bone must not trap a front. Otherwise all labels at once (:func:`cmf_solve`)."""

@@ -383,10 +383,33 @@ def test_a_seed_on_dense_cortex_starts_its_front_from_the_bone_around_it():
         return seg.seed_distances(ct, (1.0, 1.0, 1.0), seeds, probability, model, params,
                                   release_mm=release_mm)[0]
 
-    released, reference = arrival(on_cortex, 3.0), arrival(trabecular, 3.0)
+    released, reference = arrival(on_cortex, 3.0), arrival(trabecular)  # the reference: one voxel's front
     assert released[near] < 1.5 * reference[near]
     assert released[far] > 3.0 * released[near]  # the dense ridge is still a barrier
     assert arrival(on_cortex)[far] < 0.5 * released[far]  # without release the window falls back to flat
+
+
+def test_a_click_on_the_wall_of_a_marrow_pocket_starts_its_front_from_the_bone_around_it():
+    """A click on the steep edge of bone (here the wall of a fatty-marrow pocket, 276 HU) sits where the
+    geodesic's local cost is dear in every direction, so its front could hardly leave it; with
+    ``release_mm`` (the bones stage) every click starts from the bone within that radius, and reaches
+    the rest of its bone as cheaply as a click 2 mm deeper would."""
+    ct = np.full((24, 24, 40), 40.0, np.float32)
+    ct[4:20, 4:20, 4:36] = 320.0
+    ct[8:16, 8:16, 6:14] = 60.0  # the pocket
+    ct = ndimage.gaussian_filter(ct, 0.6)
+    model = seg.load_intensity_model()
+    probability = seg.bone_probability(ct, model)
+    target = (12, 12, 24)  # 10 mm into the bone beyond the pocket
+
+    def arrival(x, release_mm=None):
+        return seg.seed_distances(ct, (1.0, 1.0, 1.0), {1: np.array([[12, 12, x]])}, probability, model,
+                                  seg.CMFParameters(), release_mm=release_mm)[0][target]
+
+    wall, deeper = 14, 16
+    assert arrival(wall) > 2.0 * arrival(deeper)  # without release the wall click is held back
+    assert arrival(wall, 3.0) < arrival(deeper)
+    assert arrival(wall, 3.0) < 0.5 * arrival(wall)
 
 
 def test_region_grow_cuts_from_a_seed_in_bone_when_the_first_click_is_not():

@@ -48,6 +48,61 @@ REAL_CT_DIR = REPO.parent / "shared" / "data" / "pelvic-fracture-ct"
 
 # Hand-written notes of past runs, newest first; the report carries them below its table.
 NOTES = """
+## 2026-12-16, session 13: where the large Hausdorff distances come from now
+
+The default (reclaim 6 mm) on cases 0-14 of the v4 cache (70 fragments; mean Hausdorff 10.6 mm, median
+4.8), the farthest error voxel of each fragment classified by what the other map holds there (dev script,
+no code change):
+
+| farthest error against | fragments with HD > 5 mm | with HD > 10 mm |
+|---|---|---|
+| a fragment of another bone (sacroiliac joint, symphysis) | 22 | 15 |
+| background (a missed or added rim, a thin process) | 7 | 3 |
+| a fragment of the same bone | 4 | 1 |
+
+Fragments whose worst error is a swap with another bone carry 68% of the summed Hausdorff distance. The
+swapped pieces are 0.2-22 mL of bone (the farthest voxel at 560-1520 HU) at a sacroiliac joint (cases 2,
+3, 5, 6, 8, 11, 12, 13, 14) or at the symphysis (3, 4, 6, 10, 12), placed by the bones stage on its 2 mm grid, beyond the
+reach of the fine level (one coarse voxel, plus `fragment_band` within a bone). Examples: case_004, 15 mL of
+the right pubis (the right innominate's one click is 149 mm away, the left innominate's nearest 82 mm)
+went to the left innominate across a visible symphysis gap (3 mm, median 72 HU); case_002, 11 mL of the
+left ilium went to the sacrum at a sacroiliac joint whose bones touch (408 face contacts), 5 mm from a
+contact click of the ilium. Reassigning the pieces of a label that D1's bone does not connect to its
+seeded piece (to the label whose bone they touch) moved nothing: the pieces are bone-connected to the
+label that took them. What would reach them: a bones stage that sees 1 mm gaps (`bone_fine_barriers`,
+session 8: Hausdorff 14.5 -> 13.1 mm, but real 001 lost its bones), or a prior on where each bone is (the
+atlas registered to the CT). Re-measured today, fine barriers on real 001: the sacrum takes 85% of the right
+innominate (Dice 1: 0.462, 21: 0.078; real 002 unchanged), through the sacrum's dense clicks (712, 499 HU),
+not its fatty-marrow one; the innominate has a single click (345 HU). Taking the dearest fine cost only in
+blocks holding both bone-like and tissue-like voxels (a gap or a surface; texture inside bone keeps the
+block-mean cost; a dev monkeypatch) changed nothing (1: 0.467, 21: 0.106). So it is not the texture, as
+session 8 guessed, but the click (below).
+
+**Then built: every click released, and the fine barriers on.** Why the fine barriers broke real 001:
+at the CT's resolution its right innominate's only click (345 HU, on the steep edge of the cortex) reached
+one voxel within T < 80 mm, so the sacrum took the bone, at 1 mm (`coarse_mm=1`: 1: 0.493, 21: 0.130) as
+with the fine barriers; the 2 mm block mean had smoothed that edge away. The bones stage's release
+(`bone_seed_release_mm`, 3 mm), which let a click on dense cortex start from the bone around it, now
+does so for every click (`seed_distances` with `release_mm`); test: a click on the wall of a fatty-marrow
+pocket reaches the bone beyond it as cheaply as a click 2 mm deeper, and without release pays more than
+twice as much. With that, `bone_fine_barriers` is on by default. The same 30 cases and seeds:
+
+| | session 12 | release every click + fine barriers (default) |
+|---|---|---|
+| Dice, simulated, mean +- SD | 0.955 +- 0.054 | **0.960 +- 0.051** |
+| Hausdorff, simulated (mm) | 11.2 +- 13.2 | **8.6 +- 10.6** (median per fragment 5.0 -> 4.2; over 10 mm: 46 -> 31 of 140) |
+| HD95 (mm) | 2.58 +- 4.92 | **1.88 +- 4.00** |
+| fragments better / worse (Hausdorff by 0.5 mm; Dice by 0.005) | | 44 / 7; 29 / 0 |
+| success | 97% | 97% (case_017's within-bone contact) |
+| real CTs, mean; min | 0.934; 0.770 | 0.930; 0.769 (001: 0.769, 0.906, 0.968, 0.905; 002: 0.933, 0.974, 0.968, 0.973, 0.978) |
+| real CTs with the annotators' 3 mm rim | 0.956; 0.793 | 0.953; 0.792 |
+| time per case, wall (CPU) s | 14.5 (19.7) | 13.0 (18.5) (the D1 reuse of session 12's last commit included) |
+
+Largest gains: case_003 fragment 22 (Hausdorff 47.8 -> 11.4 mm, Dice 0.795 -> 0.919), case_004 21 (30.2
+-> 2.2), case_014 11 (70.3 -> 38.4). Worst: case_023 21 (32.3 -> 38.7), case_006 1 (6.7 -> 8.8). On the
+real CTs 001's left innominate lost 0.025 (0.931 -> 0.906); the rest moved by 0.006 or less. On cases 0-14
+(the table of the diagnosis above) the mean Hausdorff went from 10.6 to 7.2 mm.
+
 ## 2026-12-16, session 12: thin bone taken back after the solve (reclaim_mm = 6)
 
 Where the Hausdorff distance comes from (cases 0-3, CMF, the farthest error voxel of each fragment): for
