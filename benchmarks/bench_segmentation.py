@@ -101,7 +101,10 @@ twice as much. With that, `bone_fine_barriers` is on by default. The same 30 cas
 Largest gains: case_003 fragment 22 (Hausdorff 47.8 -> 11.4 mm, Dice 0.795 -> 0.919), case_004 21 (30.2
 -> 2.2), case_014 11 (70.3 -> 38.4). Worst: case_023 21 (32.3 -> 38.7), case_006 1 (6.7 -> 8.8). On the
 real CTs 001's left innominate lost 0.025 (0.931 -> 0.906); the rest moved by 0.006 or less. On cases 0-14
-(the table of the diagnosis above) the mean Hausdorff went from 10.6 to 7.2 mm.
+(the table of the diagnosis above) the mean Hausdorff went from 10.6 to 7.2 mm. On those cases, against
+the new default: a release of 5 mm instead of 3 gives 7.20 mm (5 fragments better, 3 worse), a bones
+competition of 1.0 instead of 0.5 gives 7.28 (1 / 3), Dice unchanged in both; neither is the lever for the
+swaps that remain.
 
 ## 2026-12-16, session 12: thin bone taken back after the solve (reclaim_mm = 6)
 
