@@ -99,7 +99,7 @@ their previous level's pose (within about 1 mm). `register_files` and `check_lab
 identical; the flags' GO moved by at most 0.008 (cases 8, 20, 35, 37). Interleaved A/B on 6 cases: 8.10
 -> 7.19 s wall, 14.7 -> 13.1 CPU s. The 40-case run (table above): the same errors to the last digit,
 7.62 s wall against 10.21 s in session 12. The rest of that difference is the machine: session 12's
-cases 0-11 took 9.75 s, and this session the unchanged search on the same cases 8.2 s.
+run took 9.75 s on cases 0-11, which the A/B's 11% saving would bring to 8.7 s; this run took 7.95 s on them.
 
 **Small fragments: convergence and bias.** With the geometry known, along the line from the pose found to
 the truth GC still rises for three of four of the worst small fragments (case_019 fragment 13, 32 mL:
