@@ -920,15 +920,15 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
                                           level.sigma_mm, level.sigma_deg, seed + index, bound, obstacles, measure)
                               for measure in searches]
                     found = np.stack([pose for pose, _, _ in solved])
-                    values = _score(fixed, [bodies[index]], found, [view.projection() for view in fixed],
-                                    settings.chunk, searches[0]) - penalties(found, [bodies[index]], settings,
-                                                                             bound, obstacles)
+                    projections = [view.projection() for view in fixed]
+                    values = _score(fixed, [bodies[index]], found, projections, settings.chunk,
+                                    searches[0]) - penalties(found, [bodies[index]], settings, bound, obstacles)
                     pose, after, before = found[int(np.argmax(values))], float(np.max(values)), solved[0][2]
                     poses[index] = pose[0]
                     result.scores[f"body_{moving[index]}_{level.downsample}x"] = (before, after)
                     if number == len(settings.levels) - 1:  # the reliability check's GO, in the same views
                         start, final = _score(fixed, [bodies[index]], np.stack([np.eye(4), pose[0]])[:, None],
-                                              [view.projection() for view in fixed], settings.chunk)
+                                              projections, settings.chunk)
                         result.scores[f"fragment_{moving[index]}"] = (float(start), float(final))
         for index, label in enumerate(moving):
             result.poses[label] = poses[index]

@@ -745,10 +745,9 @@ def seed_distances(ct: np.ndarray, spacing, seeds_kji: dict, probability: np.nda
     ``stop``)."""
     low = model.soft_tissue[1]
     high = model.trabecular[1] + params.distance_window_sd * model.trabecular[2]
-    seed_hu = np.concatenate([ct[tuple(v.T)] for v in seeds_kji.values()])
     starts = dict(seeds_kji)
     if release_mm is None:
-        if np.any(seed_hu > high):
+        if any(np.any(ct[tuple(v.T)] > high) for v in seeds_kji.values()):
             high = model.trabecular[1]  # a seed on the dense ridge could not leave it: the plain window
     else:  # every click is a spot on the bone: its front starts from the bone under the window's top there
         for label, voxels in seeds_kji.items():
