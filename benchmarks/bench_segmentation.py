@@ -48,6 +48,51 @@ REAL_CT_DIR = REPO.parent / "shared" / "data" / "pelvic-fracture-ct"
 
 # Hand-written notes of past runs, newest first; the report carries them below its table.
 NOTES = """
+## 2026-12-19, session 14: what the Hausdorff goal needs, and three levers that did not move it
+
+No default changed; the table at the top is this session's re-run on a new machine. The atlas and the
+v4 cases were rebuilt there (the cache does not travel): Dice, HD95, success and the real CTs are session
+13's to the last digit; cases 002 and 026 differ (mean Hausdorff 8.55 -> 8.66 mm), all else is
+identical. This machine is slower: 18.3 s wall (25.8 CPU s) per case in the first run against 13.0
+(18.5) in session 13, for the same work. (`--workers 2` on a fresh machine failed before: the pool's
+workers, being daemons, could not build the atlas with a pool of their own; the atlas is now built
+first.)
+
+**The budget.** Each fragment's farthest error voxel, its error piece (the connected component of the
+symmetric difference that holds it) and the Hausdorff distance with that one piece corrected (dev script,
+the 140 fragments of the run):
+
+| worst error | fragments with HD > 2 mm | > 5 mm | > 10 mm | share of the summed HD |
+|---|---|---|---|---|
+| a swap with another bone (sacroiliac joint, symphysis) | 35 | 26 | 14 | 38% |
+| a swap with a fragment of the same bone | 23 | 14 | 11 | 28% |
+| a missed rim or thin plate (truth bone, segmentation background) | 29 | 15 | 5 | 20% |
+| added bone (segmentation bone, truth background) | 32 | 4 | 2 | 13% |
+
+Correcting only each fragment's worst piece would take the mean Hausdorff from 8.66 to 3.66 mm (median
+4.24 -> 2.64): the swaps carry most of it, but the <= 2 mm goal also needs the rim and plate misses of
+about a third of the fragments closed.
+
+**Clicks whose 3 mm release reaches another bone.** On the 2 mm grid the release ball of some click
+covers voxels of another bone's truth in 6 of the 30 cases (3, 5, 6, 12, 16, 27), four of them among the
+swaps. Measured on those 6 cases (26 fragments, dev changes, not kept):
+
+| bones stage | mean Hausdorff (mm) |
+|---|---|
+| default | 11.42 |
+| release only to the bone a click sees: a straight segment from the click along which the CT stays within a trabecular SD (71 HU) of its ends' range (no gap or ridge between), at 1 mm; coarse starts where a block is half released | 11.47 (case_006 21: 12.7 -> 7.3; case_027 21: 34.3 -> 37.3) |
+| the same, and the click's own coarse voxel dropped when its block is not half released | 12.96 |
+
+Why not: in case_012 the 12 mL piece of the right pubis that goes to the left innominate touches it with
+no gap and no ridge between (179 face contacts, 310 HU at the junction); both bones' fronts reach the
+piece only through dear voxels (T 14,000 against 17,000 mm-equivalent, D2 saturated for both), and the
+competition gives it to the left innominate, whose contact click's 2 mm block straddles the symphysis.
+Nothing local in the image separates them there; a prior on where each bone lies would.
+
+**A competition term in the fragments stage** (0.5, as the bones stage has; a dev monkeypatch) on the 6
+cases with same-bone swaps (4, 16, 17, 18, 24, 26; 28 fragments): mean Hausdorff 13.93 -> 15.38 mm, Dice
+down in 8 of 12 changed fragments; case_017's failure stays (Dice 0.77 / 0.43). Not kept.
+
 ## 2026-12-16, session 13: where the large Hausdorff distances come from now
 
 The default (reclaim 6 mm) on cases 0-14 of the v4 cache (70 fragments; mean Hausdorff 10.6 mm, median
@@ -530,6 +575,7 @@ def _make_case(k: int) -> str:
 def simulated_cases(count: int, workers: int = 1) -> list[Path]:
     """Folders of the first ``count`` simulated cases, generated where missing."""
     if workers > 1:
+        builtin_atlas()  # generated here if missing: pool workers are daemons and cannot start its own pool
         with multiprocessing.get_context("spawn").Pool(workers) as pool:
             return [Path(p) for p in pool.map(_make_case, range(count))]
     return [Path(_make_case(k)) for k in range(count)]
@@ -613,7 +659,33 @@ def run_case(ct: sitk.Image, truth: sitk.Image, seeds: dict, method: str, save=N
         io.write_image(save, labels, overwrite=True)
     scores = metrics.evaluate(truth, labels)
     return {"method": method, "wall_s": wall, "cpu_s": cpu, "stages": stages, "error": error,
-            "fragments": scores["fragments"], "success": scores["success"] and error is None}
+            "fragments": scores["fragments"], "success": scores["success"] and error is None,
+            "labels": labels}
+
+
+# A piece of one fragment that another took, this large or more, gets a corrective click (--corrective).
+CORRECTIVE_MIN_ML = 1.0
+
+
+def corrective_clicks(truth: sitk.Image, labels: sitk.Image) -> dict:
+    """The clicks a user correcting ``labels`` would add, ``{label: (k, 3) LPS}``: one at the deepest
+    voxel of each connected piece of a fragment's truth that another fragment took (at least
+    CORRECTIVE_MIN_ML), labelled with the true fragment."""
+    from scipy import ndimage
+    truth_array, labels_array = sitk.GetArrayViewFromImage(truth), sitk.GetArrayViewFromImage(labels)
+    spacing = np.array(truth.GetSpacing()[::-1])
+    taken = (truth_array > 0) & (labels_array > 0) & (truth_array != labels_array)
+    clicks = {}
+    for label in np.unique(truth_array[taken]):
+        pieces, _ = ndimage.label(taken & (truth_array == label))
+        for number, box in enumerate(ndimage.find_objects(pieces), start=1):
+            piece = pieces[box] == number
+            if np.count_nonzero(piece) * spacing.prod() / 1000.0 < CORRECTIVE_MIN_ML:
+                continue
+            depth = ndimage.distance_transform_edt(np.pad(piece, 1), sampling=spacing)[1:-1, 1:-1, 1:-1]
+            kji = np.add(np.unravel_index(np.argmax(depth), piece.shape), [b.start for b in box])
+            clicks.setdefault(int(label), []).append(truth.TransformIndexToPhysicalPoint([int(i) for i in kji[::-1]]))
+    return {label: np.array(points) for label, points in clicks.items()}
 
 
 def _mean_sd(values) -> str:
@@ -649,6 +721,14 @@ def table(records: list[dict], methods: list[str]) -> str:
     if rim:
         rows.append(f"| ... real CTs, CMF with {ANNOTATION_OPTIONS} (the annotators' convention) | | | >= 0.93 | "
                     f"{np.mean(rim):.3f}; {np.min(rim):.3f} |" + " |" * (len(methods) - 1))
+    corrected = [r for r in records if r["method"] == "cmf, corrected"]
+    if corrected:
+        dices = [f["dice"] for r in corrected for f in r["fragments"].values()]
+        hds = [f["hausdorff_mm"] for r in corrected for f in r["fragments"].values()]
+        rows.append(f"| ... CMF after one round of corrective clicks ({np.mean([r['clicks'] for r in corrected]):.2f} "
+                    f"per case, one per piece >= {CORRECTIVE_MIN_ML:g} mL that another fragment took): Dice; "
+                    f"Hausdorff (mm); success | | | | {_mean_sd(dices)}; {_mean_sd(hds)}; "
+                    f"{100 * np.mean([r['success'] for r in corrected]):.0f}% |" + " |" * (len(methods) - 1))
     row("time per case, simulated: wall (CPU) s", "1.4 min", "", "<= 20 s",
         lambda m: f"{np.mean([r['wall_s'] for r in pick(m, False)]):.1f} ({np.mean([r['cpu_s'] for r in pick(m, False)]):.1f})"
         if pick(m, False) else "-")
@@ -677,6 +757,8 @@ def main(argv=None) -> int:
     parser.add_argument("--option", action="append", default=[], metavar="NAME=VALUE",
                         help="a CMF option (Python literal), for experiments; repeatable")
     parser.add_argument("--save", default="", help="folder to write each label map into (diagnosis)")
+    parser.add_argument("--corrective", action="store_true",
+                        help="simulated cases: segment again after one round of corrective clicks (CMF)")
     parser.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "segmentation.md"))
     args = parser.parse_args(argv)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
@@ -700,8 +782,20 @@ def main(argv=None) -> int:
             record = run_case(ct, truth, seeds, method, save, **(cmf_options if method == "cmf" else {}))
             record.update(name=folder.name, real=False)
             records.append(record)
-            print(f"{folder.name} {method}: wall {record['wall_s']:.1f} s cpu {record['cpu_s']:.1f} s, Dice " +
-                  ", ".join(f"{k} {f['dice']:.3f}" for k, f in record["fragments"].items()), flush=True)
+            if args.corrective and method == "cmf":
+                clicks = corrective_clicks(truth, record["labels"])
+                if clicks:
+                    merged = {label: np.concatenate([points] + ([clicks[label]] if label in clicks else []))
+                              for label, points in seeds.items()}
+                    corrected = run_case(ct, truth, merged, method, None, **cmf_options)
+                else:  # nothing to correct: the same segmentation
+                    corrected = dict(record)
+                corrected.update(name=folder.name, real=False, method="cmf, corrected",
+                                 clicks=sum(len(v) for v in clicks.values()))
+                records.append(corrected)
+            for r in records[-2 if args.corrective and method == "cmf" else -1:]:
+                print(f"{folder.name} {r['method']}: wall {r['wall_s']:.1f} s cpu {r['cpu_s']:.1f} s, Dice " +
+                      ", ".join(f"{k} {f['dice']:.3f}" for k, f in r["fragments"].items()), flush=True)
     if not args.no_real:
         for case in real_cases():
             variants = [(m, m, cmf_options if m == "cmf" else {}) for m in methods]
@@ -733,7 +827,8 @@ def main(argv=None) -> int:
                      (f" (error: {r['error']})" if r.get("error") else "") + " |")
     text = "\n".join(lines) + "\n"
     io.write_text(args.out, text, overwrite=True)
-    io.write_json(Path(args.out).with_suffix(".json"), records, overwrite=True)
+    io.write_json(Path(args.out).with_suffix(".json"), [{k: v for k, v in r.items() if k != "labels"}
+                                                        for r in records], overwrite=True)
     print(text)
     return 0
 
