@@ -89,6 +89,25 @@ def run_case(folder: Path, settings: RegistrationSettings, names=("ap", "inlet")
 
 
 NOTES = """
+## Session 14: the same code on a slower machine
+
+No registration change. This session's machine (AMD EPYC, 2.45 GHz, 2 cores) is slower than session
+13's: the segmentation bench took 1.4x the CPU seconds for identical work. The bench cases had to be
+simulated again (the cache does not travel; 13 of the 40 in the session's time). Cases 0-11, 30 dislocated
+fragments, `--cases 12 --cached-only`, idle machine:
+
+| | mean mm / deg | median mm / deg | >= 50 mL deg | < 50 mL deg | success | geometry mm | wall (CPU) s |
+|---|---|---|---|---|---|---|---|
+| session 13 (its machine, its cases) | 0.51 / 0.47 | | 0.31 | 0.76 | 100% | 0.38 | 7.95 (14.4) |
+| session 14 (this machine, the cases re-simulated) | 0.63 / 0.45 | 0.48 / 0.27 | 0.27 | 0.76 | 100% | 0.41 | **13.9 (24.6)** |
+
+- The time goal (<= 10 s) holds on session 13's machine, not on this one: 1.75x the wall time, 1.7x
+  the CPU time.
+- 4 of the 12 re-simulated cases (3, 5, 8, 10) give their fragments the errors of session 13 to the
+  last digit; the other 8 differ. The segmentation bench's re-simulated cases differ in 2 of 30.
+  So the simulation is not reproducible from machine to machine for some subjects. The cause was not
+  found this session; the next step is to compare a subject's atlas CT and case CT across two machines.
+
 ## Session 13: the reliability check reuses the last level's views; why the small fragments turn
 
 **Time.** The reliability check prepared every view again for each fragment (0.3-0.9 s per case). It now

@@ -89,6 +89,24 @@ piece only through dear voxels (T 14,000 against 17,000 mm-equivalent, D2 satura
 competition gives it to the left innominate, whose contact click's 2 mm block straddles the symphysis.
 Nothing local in the image separates them there; a prior on where each bone lies would.
 
+**With the user in the loop: one round of corrective clicks** (`--corrective`, CMF only, the 30 cases).
+After the first segmentation, each connected piece of a fragment's truth that another fragment took
+(1 mL or more) gets one click at its deepest voxel, labelled with the true fragment, and the case is
+segmented again:
+
+| | clicks added | Dice, mean +- SD | Hausdorff (mm) | fragments over 10 mm | success |
+|---|---|---|---|---|---|
+| the simulated user's clicks (table at the top) | | 0.960 +- 0.051 | 8.66 +- 10.61 (median 4.24) | 32 of 140 | 97% |
+| + one round of corrective clicks | 19 in 16 cases (0.63 per case) | **0.968 +- 0.019** | 6.45 +- 7.63 (median 4.12) | 15 | **100%** |
+
+- A click fixes most swaps: case_004 fragments 11 / 12 go from 38 / 42 mm to 5 / 3 mm, case_016's
+  fragments 21 / 22 from 33 / 31 to 9 / 4 mm, and case_017's failure becomes a success (Dice 0.77 / 0.43 ->
+  0.93 / 0.80).
+- Some remain: case_012 fragment 11 stays at 48-50 mm with a click inside the piece, and case_019's
+  fragment 11 got worse (9 -> 41 mm).
+- So the study's success criterion is met with the tool used as intended, by a user who looks at the
+  result and clicks once where it is wrong; the Hausdorff goal is not, even then.
+
 **A competition term in the fragments stage** (0.5, as the bones stage has; a dev monkeypatch) on the 6
 cases with same-bone swaps (4, 16, 17, 18, 24, 26; 28 fragments): mean Hausdorff 13.93 -> 15.38 mm, Dice
 down in 8 of 12 changed fragments; case_017's failure stays (Dice 0.77 / 0.43). Not kept.
