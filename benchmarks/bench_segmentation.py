@@ -48,13 +48,13 @@ REAL_CT_DIR = REPO.parent / "shared" / "data" / "pelvic-fracture-ct"
 
 # Hand-written notes of past runs, newest first; the report carries them below its table.
 NOTES = """
-## 2026-12-19, session 14: what the Hausdorff goal needs, and three levers that did not move it
+## 2026-12-19, session 14: what the Hausdorff goal needs, two levers that did not move it, one click that does
 
 No default changed; the table at the top is this session's re-run on a new machine. The atlas and the
 v4 cases were rebuilt there (the cache does not travel): Dice, HD95, success and the real CTs are session
 13's to the last digit; cases 002 and 026 differ (mean Hausdorff 8.55 -> 8.66 mm), all else is
-identical. This machine is slower: 18.3 s wall (25.8 CPU s) per case in the first run against 13.0
-(18.5) in session 13, for the same work. (`--workers 2` on a fresh machine failed before: the pool's
+identical. This machine is slower: 18.4 s wall (25.7 CPU s) per case against 13.0 (18.5) in session
+13, for the same work. (`--workers 2` on a fresh machine failed before: the pool's
 workers, being daemons, could not build the atlas with a pool of their own; the atlas is now built
 first.)
 
@@ -658,8 +658,8 @@ ANNOTATION_OPTIONS = {"rim_mm": 3.0}
 
 
 def run_case(ct: sitk.Image, truth: sitk.Image, seeds: dict, method: str, save=None, **options) -> dict:
-    """Segment one case; per-fragment metrics and seconds (wall and CPU of this process); with ``save``
-    (a path), the label map is written there."""
+    """Segment one case: per-fragment metrics, seconds (wall and CPU of this process) and the label map
+    (``labels``); with ``save`` (a path), the label map is written there."""
     from fracture_reduction.logic.errors import InputError
     from fracture_reduction.logic.segmentation import segment
     wall, cpu = time.perf_counter(), time.process_time()
@@ -799,7 +799,7 @@ def main(argv=None) -> int:
             save = Path(args.save) / f"{folder.name}_{method}.nii.gz" if args.save else None
             record = run_case(ct, truth, seeds, method, save, **(cmf_options if method == "cmf" else {}))
             record.update(name=folder.name, real=False)
-            records.append(record)
+            case_records = [record]
             if args.corrective and method == "cmf":
                 clicks = corrective_clicks(truth, record["labels"])
                 if clicks:
@@ -810,8 +810,9 @@ def main(argv=None) -> int:
                     corrected = dict(record)
                 corrected.update(name=folder.name, real=False, method="cmf, corrected",
                                  clicks=sum(len(v) for v in clicks.values()))
-                records.append(corrected)
-            for r in records[-2 if args.corrective and method == "cmf" else -1:]:
+                case_records.append(corrected)
+            records += case_records
+            for r in case_records:
                 print(f"{folder.name} {r['method']}: wall {r['wall_s']:.1f} s cpu {r['cpu_s']:.1f} s, Dice " +
                       ", ".join(f"{k} {f['dice']:.3f}" for k, f in r["fragments"].items()), flush=True)
     if not args.no_real:
