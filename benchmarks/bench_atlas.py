@@ -8,12 +8,12 @@ Markdown table of wall-clock seconds.
 """
 
 import argparse
-import os
 import tempfile
 import time
 from pathlib import Path
 
 from fracture_reduction.logic.simulation.atlas import generate_atlas
+from machine import describe
 
 
 def main():
@@ -29,7 +29,7 @@ def main():
             seconds = time.perf_counter() - start
             size = sum(p.stat().st_size for p in folder.iterdir()) / 1e6
             rows.append(f"| {label} | {count} | {seconds:.1f} | {seconds / count:.2f} | {size:.0f} |")
-    print(f"machine: {os.cpu_count()} cores; 1.0 mm grid, pelvis + 30 mm\n")
+    print(f"machine: {describe()}; 1.0 mm grid, pelvis + 30 mm\n")
     print("| atlas | subjects | seconds | s / subject | MB on disk |\n|---|---|---|---|---|")
     print("\n".join(rows))
 

@@ -42,6 +42,7 @@ from fracture_reduction.logic.geometry import compose, transform_error
 from fracture_reduction.logic.simulation import fracture
 from fracture_reduction.logic.simulation.anatomy import BONE_NAMES
 from fracture_reduction.logic.simulation.atlas import AtlasParameters, builtin_atlas, load_atlas, prepare_reference
+from machine import describe
 
 RESULTS = Path(__file__).resolve().parent / "results"
 CATEGORIES = ("unilateral-2", "unilateral-3", "bilateral-2")
@@ -162,7 +163,7 @@ def report(records: list[dict], meta: dict, detection: list[dict]) -> str:
     lines = ["# Reduction planning (issue 6): benchmark", "",
              f"`nice -n 5 python3 benchmarks/bench_planning.py {meta.get('argv', '')}` on the built-in atlas "
              f"(40 subjects), leave-one-out templates (2 mm), label maps resampled to {meta['spacing']} mm. "
-             f"{meta['cores']} cores, load average {meta['load_before']} before the run and {meta['load_after']} "
+             f"{meta.get('machine', str(meta['cores']) + ' cores')}, load average {meta['load_before']} before the run and {meta['load_after']} "
              "after (the machine is shared with other jobs: times are upper bounds).", "",
              "Fragments: **ground-truth fragment labels** of the simulated fracture (CMF segmentation from the "
              "seeds is not in this loop yet). Dislocated bones given from the simulation (detection scored "
@@ -347,7 +348,7 @@ def main(argv=None) -> int:
     if not args.report_only:
         atlas_dir = builtin_atlas()
         atlas = load_atlas(atlas_dir)
-        meta.update(spacing=args.spacing, cores=os.cpu_count(), load_before=round(os.getloadavg()[0], 1),
+        meta.update(spacing=args.spacing, cores=os.cpu_count(), machine=describe(), load_before=round(os.getloadavg()[0], 1),
                     argv=" ".join(sys.argv[1:]))
         done = {(r["subject"], r["category"]) for r in data["records"]}
         started = time.perf_counter()

@@ -30,6 +30,7 @@ import numpy as np
 from fracture_reduction.logic.projection import CArmGeometry
 from fracture_reduction.logic.registration import RegistrationSettings, register_files, registration_error
 from fracture_reduction.logic.simulation.atlas import builtin_atlas, cache_dir
+from machine import describe
 from fracture_reduction.logic.simulation.case import simulate_case
 
 ROOT = Path(__file__).resolve().parent
@@ -581,7 +582,7 @@ def _mean_sd(values) -> str:
 def table(results: list[dict], names, settings: RegistrationSettings, started: str, notes: bool = True) -> str:
     """The markdown report of ``results``."""
     lines = ["# 3D-2D registration benchmark", "",
-             f"Run {started} on `nproc` = {os.cpu_count()} cores; load average (the run's own threads "
+             f"Run {started} on {describe()}; load average (the run's own threads "
              f"included) during the run {min(r['load'] for r in results):.1f}-{max(r['load'] for r in results):.1f}. "
              f"{len(results)} simulated cases ({', '.join(sorted({r['category'] for r in results}))}), views "
              f"{' + '.join(names)}, started from the preoperative poses and "

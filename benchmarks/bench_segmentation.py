@@ -40,6 +40,7 @@ import SimpleITK as sitk
 from fracture_reduction.logic import io, metrics
 from fracture_reduction.logic.simulation.atlas import builtin_atlas, cache_dir, load_atlas
 from fracture_reduction.logic.simulation.fracture import CATEGORIES, place_seeds
+from machine import describe
 
 BENCH_SEED = 4
 REPO = Path(__file__).resolve().parents[1]
@@ -830,7 +831,7 @@ def main(argv=None) -> int:
                       ", ".join(f"{k} {f['dice']:.3f}" for k, f in record["fragments"].items()), flush=True)
     load_after = os.getloadavg()
     lines = ["# Fragment segmentation benchmark (issue 4)", "",
-             f"Machine: {os.cpu_count()} cores; load average {load_before[0]:.1f} before, {load_after[0]:.1f} "
+             f"Machine: {describe()}; load average {load_before[0]:.1f} before, {load_after[0]:.1f} "
              f"after (shared with other jobs, so wall-clock times are pessimistic; CPU seconds are this "
              f"process's). Command: `python3 benchmarks/bench_segmentation.py "
              f"{' '.join(argv if argv is not None else sys.argv[1:])}`; "

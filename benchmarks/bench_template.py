@@ -36,6 +36,7 @@ from fracture_reduction.logic import template as tm
 from fracture_reduction.logic.geometry import apply_transform, invert, transform_error, voxel_centers
 from fracture_reduction.logic.simulation.anatomy import BONE_NAMES, LEFT_INNOMINATE, RIGHT_INNOMINATE
 from fracture_reduction.logic.simulation.atlas import builtin_atlas, load_atlas
+from machine import describe
 from fracture_reduction.logic.metrics import dice
 
 RESULTS = Path(__file__).resolve().parent / "results" / "template.md"
@@ -236,7 +237,7 @@ def main(argv=None) -> int:
         "# Adaptive template (issue 5): benchmark",
         "",
         f"`python3 benchmarks/bench_template.py{' --cold' if args.cold else ''}` on the built-in atlas "
-        f"({count} subjects, 1 mm label maps), template at 2 mm; {os.cpu_count()} cores, load average "
+        f"({count} subjects, 1 mm label maps), template at 2 mm; {describe()}, load average "
         f"{load_before[0]:.1f} before the run, {os.getloadavg()[0]:.1f} after (the machine is shared).",
         "",
         "## Build",
