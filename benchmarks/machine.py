@@ -23,12 +23,22 @@ def cpu_model() -> str:
     return platform.processor() or "unknown CPU"
 
 
+def compile_target() -> str:
+    """The CPU that numba compiles the inner loops for (LLVM's name, e.g. ``znver3``): its vector width
+    sets the speed of the DRR and max-flow kernels."""
+    try:
+        import llvmlite.binding as llvm
+        return llvm.get_host_cpu_name()
+    except ImportError:
+        return "unknown"
+
+
 def describe() -> str:
-    """``"2 cores (AMD EPYC); numpy 2.4.6, scipy 1.17.1, ..."``"""
+    """``"2 cores (AMD EPYC, compiled for znver3); numpy 2.4.6, scipy 1.17.1, ..."``"""
     versions = []
     for name in PACKAGES:
         try:
             versions.append(f"{name} {metadata.version(name)}")
         except metadata.PackageNotFoundError:
             versions.append(f"{name} absent")
-    return f"{os.cpu_count()} cores ({cpu_model()}); " + ", ".join(versions)
+    return f"{os.cpu_count()} cores ({cpu_model()}, compiled for {compile_target()}); " + ", ".join(versions)
