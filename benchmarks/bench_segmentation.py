@@ -658,9 +658,10 @@ def real_cases() -> list[dict]:
 ANNOTATION_OPTIONS = {"rim_mm": 3.0}
 
 
-def run_case(ct: sitk.Image, truth: sitk.Image, seeds: dict, method: str, save=None, **options) -> dict:
-    """Segment one case: per-fragment metrics, seconds (wall and CPU of this process) and the label map
-    (``labels``); with ``save`` (a path), the label map is written there."""
+def run_case(ct: sitk.Image, truth: sitk.Image, seeds: dict, method: str, save=None,
+             **options) -> tuple[dict, sitk.Image]:
+    """Segment one case: (record of per-fragment metrics and seconds (wall and CPU of this process), the
+    label map); with ``save`` (a path), the label map is written there."""
     from fracture_reduction.logic.errors import InputError
     from fracture_reduction.logic.segmentation import segment
     wall, cpu = time.perf_counter(), time.process_time()
@@ -678,8 +679,7 @@ def run_case(ct: sitk.Image, truth: sitk.Image, seeds: dict, method: str, save=N
         io.write_image(save, labels, overwrite=True)
     scores = metrics.evaluate(truth, labels)
     return {"method": method, "wall_s": wall, "cpu_s": cpu, "stages": stages, "error": error,
-            "fragments": scores["fragments"], "success": scores["success"] and error is None,
-            "labels": labels}
+            "fragments": scores["fragments"], "success": scores["success"] and error is None}, labels
 
 
 # A piece of one fragment that another took, this large or more, gets a corrective click (--corrective).
@@ -798,15 +798,15 @@ def main(argv=None) -> int:
         seeds = io.read_seeds(folder / "seeds.mrk.json")
         for method in methods:
             save = Path(args.save) / f"{folder.name}_{method}.nii.gz" if args.save else None
-            record = run_case(ct, truth, seeds, method, save, **(cmf_options if method == "cmf" else {}))
+            record, labels = run_case(ct, truth, seeds, method, save, **(cmf_options if method == "cmf" else {}))
             record.update(name=folder.name, real=False)
             case_records = [record]
             if args.corrective and method == "cmf":
-                clicks = corrective_clicks(truth, record["labels"])
+                clicks = corrective_clicks(truth, labels)
                 if clicks:
                     merged = {label: np.concatenate([points] + ([clicks[label]] if label in clicks else []))
                               for label, points in seeds.items()}
-                    corrected = run_case(ct, truth, merged, method, None, **cmf_options)
+                    corrected, _ = run_case(ct, truth, merged, method, None, **cmf_options)
                 else:  # nothing to correct: the same segmentation
                     corrected = dict(record)
                 corrected.update(name=folder.name, real=False, method="cmf, corrected",
@@ -824,7 +824,7 @@ def main(argv=None) -> int:
             for name, method, options in variants:
                 save = (Path(args.save) / f"{case['name'].replace(' ', '_')}_{name.split(',')[0]}"
                         f"{'_rim' if ',' in name else ''}.nii.gz") if args.save else None
-                record = run_case(case["ct"], case["labels"], case["seeds"], method, save, **options)
+                record, _ = run_case(case["ct"], case["labels"], case["seeds"], method, save, **options)
                 record.update(name=case["name"], real=True, fractured=case["fractured"], method=name)
                 records.append(record)
                 print(f"{case['name']} {method}: wall {record['wall_s']:.1f} s, Dice " +
@@ -847,8 +847,7 @@ def main(argv=None) -> int:
                      (f" (error: {r['error']})" if r.get("error") else "") + " |")
     text = "\n".join(lines) + "\n"
     io.write_text(args.out, text, overwrite=True)
-    io.write_json(Path(args.out).with_suffix(".json"), [{k: v for k, v in r.items() if k != "labels"}
-                                                        for r in records], overwrite=True)
+    io.write_json(Path(args.out).with_suffix(".json"), records, overwrite=True)
     print(text)
     return 0
 
