@@ -278,7 +278,7 @@ def pack_samples(bodies: list[Body]) -> PackedSamples:
 
 
 def splat_drrs(bodies: list[Body] | PackedSamples, poses: np.ndarray, projection: np.ndarray, shape,
-               pixel_size: float) -> np.ndarray:
+               pixel_size: float, out: np.ndarray | None = None) -> np.ndarray:
     """DRRs (K, rows, cols) of ``bodies`` (or their :func:`pack_samples`) at ``poses`` (K, B, 4, 4),
     projected by ``projection`` ((3, 4) or one per candidate (K, 3, 4)) onto ``shape`` pixels of
     ``pixel_size`` mm, by bilinear splatting of the weighted samples.
@@ -286,13 +286,19 @@ def splat_drrs(bodies: list[Body] | PackedSamples, poses: np.ndarray, projection
     A sample of attenuation-volume w at homogeneous depth w_h (1 on the detector) adds
     w / (w_h * pixel_size)^2: its attenuation spread over the pixel's back-projected area, so the
     DRR approximates line integrals. The image is as fine as the samples: smooth it by about half the
-    projected sample spacing (:func:`smoothing_px`) before taking gradients."""
+    projected sample spacing (:func:`smoothing_px`) before taking gradients. ``out``: a float32 array
+    (at least K, rows, cols) to render into (its first K images are returned), so that a search that
+    renders every generation reuses its memory instead of having fresh pages mapped and zeroed."""
     packed = bodies if isinstance(bodies, PackedSamples) else pack_samples(bodies)
     count = poses.shape[0]
     projection = np.broadcast_to(projection, (count, 3, 4))
     # (K, 3, 4) @ pose (K, B, 4, 4) -> per candidate and body, the projection of the body's points
     combined = np.einsum("kij,kbjl->kbil", projection, poses).astype(np.float32)
-    images = np.zeros((count, shape[0], shape[1]), np.float32)
+    if out is None:
+        out = np.empty((count, shape[0], shape[1]), np.float32)
+    elif out.dtype != np.float32 or out.shape[0] < count or out.shape[1:] != tuple(shape):
+        raise ValueError(f"splat_drrs: out {out.dtype} {out.shape} cannot hold {count} images of {tuple(shape)}")
+    images = out[:count]
     _splat(packed.x, packed.y, packed.z, packed.weights / np.float32(pixel_size ** 2), packed.starts, combined,
            images)
     return images
@@ -305,11 +311,12 @@ _SPLAT_BLOCK = 1024  # samples projected at once before they are spread (keeps b
 def _splat(xs, ys, zs, weights, starts, combined, images):
     """The splatting loop of :func:`splat_drrs`: each sample's four bilinear corners receive w / w_h^2
     (``weights`` already divided by the pixel area). Candidates are shared out among the cores; each
-    writes only its own image. Per body and block of samples, a first loop projects (it vectorises),
-    a second spreads; samples within a pixel of the border take the checked path."""
+    zeroes and writes only its own image. Per body and block of samples, a first loop projects (it
+    vectorises), a second spreads; samples within a pixel of the border take the checked path."""
     rows, cols = images.shape[1], images.shape[2]
     for k in numba.prange(images.shape[0]):
         image = images[k]
+        image[:] = 0.0
         columns = np.empty(_SPLAT_BLOCK, np.float32)
         lines = np.empty(_SPLAT_BLOCK, np.float32)
         amounts = np.empty(_SPLAT_BLOCK, np.float32)
@@ -388,6 +395,7 @@ class FixedView:
     background_scale: float = 0.0     # image / DRR units of the still bodies' DRR taken out of gx, gy
     moving_threshold: float = 0.0
     magnitude: np.ndarray | None = None  # of the fixed gradients (gx, gy are unit); None: 1
+    _scratch: np.ndarray | None = field(default=None, repr=False)
 
     @cached_property
     def mask_pixels(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -398,6 +406,13 @@ class FixedView:
         magnitude = np.ones(len(rows)) if self.magnitude is None else self.magnitude[rows, cols]
         return (rows.astype(np.int64), cols.astype(np.int64), self.gx[rows, cols].astype(np.float32),
                 self.gy[rows, cols].astype(np.float32), magnitude.astype(np.float32))
+
+    def scratch(self, count: int) -> np.ndarray:
+        """A float32 array (at least ``count``, rows, cols) kept with the view for rendering DRRs into
+        (:func:`splat_drrs` ``out``); its contents are overwritten by each use."""
+        if self._scratch is None or len(self._scratch) < count:
+            self._scratch = np.empty((count,) + tuple(self.shape), np.float32)
+        return self._scratch
 
     @cached_property
     def fixed_statistics(self) -> tuple[int, float, float]:
@@ -578,52 +593,60 @@ def _gaussian_taps(sigma: float, truncate: float = 3.0) -> tuple[np.ndarray, np.
 @numba.njit(cache=True, fastmath=True, parallel=True)
 def _similarity_kernel(drrs, smooth, derivative, rows, cols, fixed_gx, fixed_gy, magnitude, threshold2, scores,
                        moving):
-    """For each DRR: pad it by reflection (scipy.ndimage's "reflect" border), smooth across rows (for gx)
-    and across columns (for gy), take the derivative taps at the mask pixels only, and add cos(2 angle)
-    to the fixed unit gradient where |g|^2 exceeds ``threshold2``; for GC, add up the DRR's gradient
-    components, their squares and their products with the fixed gradient (``moving`` (K, 3)).
-    Separable: gx = d/dcol (G_row * I), gy = d/drow (G_col * I); the inner loops run along contiguous
-    rows. DRRs are shared out among the cores, each with its own scratch images."""
+    """For each DRR: its Gaussian-derivative gradients over the whole image with scipy.ndimage's
+    "reflect" borders, gx = d/dcol (G_row * I) and gy = G_col * (d/drow I); then, at the mask pixels,
+    cos(2 angle) to the fixed unit gradient where |g|^2 exceeds ``threshold2`` (GO), and for GC the sums
+    of the DRR's gradient components, their squares and their products with the fixed gradient
+    (``moving`` (K, 3)). Every pass runs along contiguous rows, so it vectorises; gathering filter taps
+    at the mask pixels instead took twice as long. DRRs are shared out among the cores, each with
+    its own scratch images."""
     count, height, width = drrs.shape
     taps = smooth.shape[0]
     radius = taps // 2
+    source_row = np.empty(height + 2 * radius, np.int64)  # the row a padded row reflects
+    for p in range(height + 2 * radius):
+        q = p - radius
+        source_row[p] = min(max(q, -q - 1), 2 * height - q - 1)
     for k in numba.prange(count):
-        padded = np.empty((height + 2 * radius, width + 2 * radius), np.float32)
-        along_rows = np.empty((height, width + 2 * radius), np.float32)   # padded columns, for gx
-        along_cols = np.empty((height + 2 * radius, width), np.float32)   # padded rows, for gy
-        for r in range(height + 2 * radius):
-            source_r = min(max(r - radius, -(r - radius) - 1), 2 * height - (r - radius) - 1)
-            for c in range(width + 2 * radius):
-                source_c = min(max(c - radius, -(c - radius) - 1), 2 * width - (c - radius) - 1)
-                padded[r, c] = drrs[k, source_r, source_c]
-        along_rows[:] = 0.0
-        along_cols[:] = 0.0
+        drr = drrs[k]
+        # across rows: the Gaussian (for gx) and its derivative (for gy), columns padded by reflection
+        smoothed = np.zeros((height, width + 2 * radius), np.float32)
+        derived = np.zeros((height, width + 2 * radius), np.float32)
+        gx = np.zeros((height, width), np.float32)
+        gy = np.zeros((height, width), np.float32)
         for r in range(height):
+            smoothed_inner, derived_inner = smoothed[r, radius:radius + width], derived[r, radius:radius + width]
             for t in range(taps):
-                w = smooth[t]
-                for c in range(width + 2 * radius):
-                    along_rows[r, c] += w * padded[r + t, c]
-        for r in range(height + 2 * radius):
-            for t in range(taps):
-                w = smooth[t]
+                line, ws, wd = drr[source_row[r + t]], smooth[t], derivative[t]
                 for c in range(width):
-                    along_cols[r, c] += w * padded[r, c + t]
+                    smoothed_inner[c] += ws * line[c]
+                for c in range(width):
+                    derived_inner[c] += wd * line[c]
+            smoothed_row, derived_row = smoothed[r], derived[r]
+            for p in range(radius):
+                left, right = radius - p - 1, radius + width + p  # padded column and the one it reflects
+                smoothed_row[left], derived_row[left] = smoothed_row[radius + p], derived_row[radius + p]
+                mirror = radius + width - p - 1
+                smoothed_row[right], derived_row[right] = smoothed_row[mirror], derived_row[mirror]
+            # along the row: the derivative of the smoothed image (gx) and the smoothing of the derived one (gy)
+            gx_row, gy_row = gx[r], gy[r]
+            for t in range(taps):
+                wd, ws = derivative[t], smooth[t]
+                for c in range(width):
+                    gx_row[c] += wd * smoothed_row[c + t]
+                for c in range(width):
+                    gy_row[c] += ws * derived_row[c + t]
         total = 0.0
         sum_b = 0.0
         sum_bb = 0.0
         sum_ab = 0.0
         for n in range(rows.shape[0]):
-            r, c = rows[n], cols[n]
-            gx = np.float32(0.0)
-            gy = np.float32(0.0)
-            for t in range(taps):
-                gx += derivative[t] * along_rows[r, c + t]
-                gy += derivative[t] * along_cols[r + t, c]
-            magnitude2 = gx * gx + gy * gy
-            dot = gx * fixed_gx[n] + gy * fixed_gy[n]
+            x, y = gx[rows[n], cols[n]], gy[rows[n], cols[n]]
+            magnitude2 = x * x + y * y
+            dot = x * fixed_gx[n] + y * fixed_gy[n]
             if magnitude2 > threshold2 and magnitude2 > 1e-30:
                 total += 2.0 * dot * dot / magnitude2 - 1.0
-            sum_b += gx + gy
+            sum_b += x + y
             sum_bb += magnitude2
             sum_ab += dot * magnitude[n]
         scores[k] = total
@@ -643,7 +666,8 @@ def _score(views: list[FixedView], bodies: list[Body] | PackedSamples, poses: np
         projection = np.broadcast_to(projection, (poses.shape[0], 3, 4))
         for start in range(0, poses.shape[0], chunk):
             part = slice(start, start + chunk)
-            drrs = splat_drrs(packed, poses[part], projection[part], view.shape, view.geometry.pixel_size)
+            drrs = splat_drrs(packed, poses[part], projection[part], view.shape, view.geometry.pixel_size,
+                              view.scratch(min(chunk, poses.shape[0])))
             score[part] += similarity(view, drrs, measure)
     return score / len(views)
 
