@@ -258,18 +258,37 @@ def partial_volume_rim(mask: np.ndarray, others: np.ndarray) -> np.ndarray:
     (every other body) that share a face with it and with no voxel of ``others``. A label map holds the
     voxels at least half bone, so the rest of the bone lies in these voxels; a voxel in a cleft between
     two bodies holds both sides' partial volumes and is neither's rim."""
-    return _face_dilation(mask) & ~mask & ~others & ~_face_dilation(others)
+    return face_dilation(mask) & ~mask & ~others & ~face_dilation(others)
 
 
-def _face_dilation(mask: np.ndarray) -> np.ndarray:
-    """``mask`` grown by its six face neighbours (``ndimage.binary_dilation``'s default, by slicing)."""
+def _neighbour_slices(ndim: int, axis: int) -> tuple[tuple, tuple]:
+    ahead, behind = [slice(None)] * ndim, [slice(None)] * ndim
+    ahead[axis], behind[axis] = slice(1, None), slice(None, -1)
+    return tuple(ahead), tuple(behind)
+
+
+def face_dilation(mask: np.ndarray) -> np.ndarray:
+    """``mask`` grown by its face neighbours (``ndimage.binary_dilation``'s default, by slicing, several
+    times faster)."""
     grown = mask.copy()
     for axis in range(mask.ndim):
-        ahead, behind = [slice(None)] * mask.ndim, [slice(None)] * mask.ndim
-        ahead[axis], behind[axis] = slice(1, None), slice(None, -1)
-        grown[tuple(ahead)] |= mask[tuple(behind)]
-        grown[tuple(behind)] |= mask[tuple(ahead)]
+        ahead, behind = _neighbour_slices(mask.ndim, axis)
+        grown[ahead] |= mask[behind]
+        grown[behind] |= mask[ahead]
     return grown
+
+
+def face_erosion(mask: np.ndarray) -> np.ndarray:
+    """The voxels of ``mask`` whose face neighbours are all in it, outside the array counting as not
+    (``ndimage.binary_erosion``'s default, by slicing)."""
+    shrunk = mask.copy()
+    for axis in range(mask.ndim):
+        ahead, behind = _neighbour_slices(mask.ndim, axis)
+        shrunk[ahead] &= mask[behind]
+        shrunk[behind] &= mask[ahead]
+        shrunk[(slice(None),) * axis + (0,)] = False
+        shrunk[(slice(None),) * axis + (-1,)] = False
+    return shrunk
 
 
 def box_image(array: np.ndarray, reference: sitk.Image, box: tuple | None = None) -> sitk.Image:

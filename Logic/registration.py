@@ -86,9 +86,9 @@ from scipy import ndimage
 
 from fracture_reduction.logic import io
 from fracture_reduction.logic.errors import InputError
-from fracture_reduction.logic.geometry import (anatomical_terms, apply_transform, check_rigid, compose,
-                                                index_to_physical_matrix, invert, partial_volume_rim, rigid_matrix,
-                                                transform_error)
+from fracture_reduction.logic.geometry import (anatomical_terms, apply_transform, check_rigid, compose, face_dilation,
+                                                face_erosion, index_to_physical_matrix, invert, partial_volume_rim,
+                                                rigid_matrix, transform_error)
 from fracture_reduction.logic.optimise import cma_minimise
 from fracture_reduction.logic.planning import check_label_map
 from fracture_reduction.logic.projection import CArmGeometry, bin_pixels, hu_to_attenuation
@@ -217,17 +217,30 @@ def block_samples(labels: sitk.Image, index: np.ndarray, density: np.ndarray, sp
     """The :class:`Body` of voxels ``index`` (N, 3) (k, j, i) of ``labels``' grid with ``density`` (N,),
     one sample per block of about ``spacing_mm`` (:func:`sample_body`)."""
     factors = np.array([max(1, int(round(spacing_mm / s))) for s in labels.GetSpacing()][::-1])  # (k, j, i)
-    blocks = (index - index.min(axis=0)) // factors
-    extent = blocks.max(axis=0) + 1
-    key = (blocks[:, 0] * extent[1] + blocks[:, 1]) * extent[2] + blocks[:, 2]
-    _, block = np.unique(key, return_inverse=True)
+    columns = [np.ascontiguousarray(index[:, a]) for a in range(3)]  # column-wise work is several times faster
+    blocks = [(c - c.min()) // f if f > 1 else c - c.min() for c, f in zip(columns, factors)]
+    extent = [int(b.max()) + 1 for b in blocks]
+    block = _rank((blocks[0] * extent[1] + blocks[1]) * extent[2] + blocks[2], int(np.prod(extent)))
     total = np.bincount(block, density)
-    mean_kji = np.stack([np.bincount(block, density * index[:, a]) for a in range(3)], axis=1) / total[:, None]
+    mean_kji = np.stack([np.bincount(block, density * c) for c in columns], axis=1) / total[:, None]
     points = apply_transform(index_to_physical_matrix(labels), mean_kji[:, ::-1])
     weights = total * np.prod(labels.GetSpacing())
-    centroid = np.average(points, axis=0, weights=weights)
+    centroid = weights @ points / weights.sum()
     return Body(label, points.astype(np.float32), weights.astype(np.float32), centroid,
                 float(np.max(factors * np.array(labels.GetSpacing()[::-1]))))
+
+
+def _rank(key: np.ndarray, size: int) -> np.ndarray:
+    """For integer keys (N,) in [0, size): each key's rank among the distinct keys (``np.unique``'s
+    inverse) without sorting where that is cheaper: voxels come in index order, so at one voxel per
+    block the keys are already distinct and increasing, and a coarser grid of blocks is small."""
+    if len(key) < 2 or np.all(key[1:] > key[:-1]):
+        return np.arange(len(key))
+    if size <= 8 * len(key) + (1 << 20):
+        present = np.zeros(size, bool)
+        present[key] = True
+        return (np.cumsum(present) - 1)[key]
+    return np.unique(key, return_inverse=True)[1]
 
 
 class Sampler:
@@ -415,6 +428,12 @@ class FixedView:
         return self._scratch
 
     @cached_property
+    def mask_row_starts(self) -> np.ndarray:
+        """(rows + 1,): the mask pixels of row r are ``mask_pixels[...][row_starts[r]:row_starts[r + 1]]``
+        (they come in row-major order)."""
+        return np.searchsorted(self.mask_pixels[0], np.arange(self.shape[0] + 1)).astype(np.int64)
+
+    @cached_property
     def fixed_statistics(self) -> tuple[int, float, float]:
         """Count, sum and variance x count of the fixed gradient components (magnitude x unit gx, gy
         at the mask's pixels) that GC correlates with the DRR's."""
@@ -432,14 +451,24 @@ class FixedView:
 def _footprint(bodies: list[Body], poses: np.ndarray, geometry: CArmGeometry, closing: int = 2) -> np.ndarray:
     """Boolean detector image of where ``bodies`` at ``poses`` (B, 4, 4) project (``geometry``'s pixels),
     gaps between the samples' pixels closed by ``closing`` iterations."""
-    points = np.concatenate([apply_transform(p, b.points) for b, p in zip(bodies, poses)])
-    pixels = np.round(geometry.project(points)).astype(np.int64)
-    rows, cols = geometry.shape
-    inside = (pixels[:, 0] >= 0) & (pixels[:, 0] < cols) & (pixels[:, 1] >= 0) & (pixels[:, 1] < rows)
     image = np.zeros(geometry.shape, bool)
-    image[pixels[inside, 1], pixels[inside, 0]] = True
+    rows, cols = geometry.shape
+    for body, pose in zip(bodies, poses):
+        matrix = geometry.projection_matrix @ pose  # one product per body, not a transform then a projection
+        homogeneous = body.points @ matrix[:, :3].T + matrix[:, 3]
+        front = homogeneous[:, 2] > 0
+        pixels = np.round(homogeneous[front, :2] / homogeneous[front, 2:]).astype(np.int64)
+        inside = (pixels[:, 0] >= 0) & (pixels[:, 0] < cols) & (pixels[:, 1] >= 0) & (pixels[:, 1] < rows)
+        image[pixels[inside, 1], pixels[inside, 0]] = True
+
+    def close(part):  # ndimage.binary_closing(part, iterations=closing), by slicing
+        for _ in range(closing):
+            part = face_dilation(part)
+        for _ in range(closing):
+            part = face_erosion(part)
+        return part
     # the closing of a window that holds every pixel it can reach equals the whole image's
-    return _in_window(image, 2 * closing + 1, lambda part: ndimage.binary_closing(part, iterations=closing))
+    return _in_window(image, 2 * closing + 1, close)
 
 
 def _near(mask: np.ndarray, distance_px: float) -> np.ndarray:
@@ -564,8 +593,8 @@ def _similarities(view: FixedView, drrs: np.ndarray) -> tuple[np.ndarray, np.nda
     smooth, derivative = _gaussian_taps(view.sigma_px)
     rows, cols, fixed_gx, fixed_gy, magnitude = view.mask_pixels
     go, moving = np.zeros(len(drrs)), np.zeros((len(drrs), 3))
-    _similarity_kernel(np.ascontiguousarray(drrs, dtype=np.float32), smooth, derivative, rows, cols, fixed_gx,
-                       fixed_gy, magnitude, np.float32(view.moving_threshold ** 2), go, moving)
+    _similarity_kernel(np.ascontiguousarray(drrs, dtype=np.float32), smooth, derivative, view.mask_row_starts, cols,
+                       fixed_gx, fixed_gy, magnitude, np.float32(view.moving_threshold ** 2), go, moving)
     # GC from the sums of the DRR's components b against the fixed ones a (2n values each)
     count, sum_a, variance_a = view.fixed_statistics
     sum_b, sum_bb, sum_ab = moving.T
@@ -591,15 +620,15 @@ def _gaussian_taps(sigma: float, truncate: float = 3.0) -> tuple[np.ndarray, np.
 
 
 @numba.njit(cache=True, fastmath=True, parallel=True)
-def _similarity_kernel(drrs, smooth, derivative, rows, cols, fixed_gx, fixed_gy, magnitude, threshold2, scores,
+def _similarity_kernel(drrs, smooth, derivative, row_starts, cols, fixed_gx, fixed_gy, magnitude, threshold2, scores,
                        moving):
-    """For each DRR: its Gaussian-derivative gradients over the whole image with scipy.ndimage's
-    "reflect" borders, gx = d/dcol (G_row * I) and gy = G_col * (d/drow I); then, at the mask pixels,
-    cos(2 angle) to the fixed unit gradient where |g|^2 exceeds ``threshold2`` (GO), and for GC the sums
-    of the DRR's gradient components, their squares and their products with the fixed gradient
-    (``moving`` (K, 3)). Every pass runs along contiguous rows, so it vectorises; gathering filter taps
-    at the mask pixels instead took twice as long. DRRs are shared out among the cores, each with
-    its own scratch images."""
+    """For each DRR, row by row: its Gaussian-derivative gradients with scipy.ndimage's "reflect"
+    borders, gx = d/dcol (G_row * I) and gy = G_col * (d/drow I); then, at the row's mask pixels
+    (``cols[row_starts[r]:row_starts[r + 1]]``), cos(2 angle) to the fixed unit gradient where |g|^2
+    exceeds ``threshold2`` (GO), and for GC the sums of the DRR's gradient components, their squares
+    and their products with the fixed gradient (``moving`` (K, 3)). Every pass runs along a contiguous
+    row held in cache, so it vectorises (gathering filter taps at the mask pixels instead took twice as
+    long); rows without mask pixels are skipped. DRRs are shared out among the cores."""
     count, height, width = drrs.shape
     taps = smooth.shape[0]
     radius = taps // 2
@@ -609,46 +638,50 @@ def _similarity_kernel(drrs, smooth, derivative, rows, cols, fixed_gx, fixed_gy,
         source_row[p] = min(max(q, -q - 1), 2 * height - q - 1)
     for k in numba.prange(count):
         drr = drrs[k]
-        # across rows: the Gaussian (for gx) and its derivative (for gy), columns padded by reflection
-        smoothed = np.zeros((height, width + 2 * radius), np.float32)
-        derived = np.zeros((height, width + 2 * radius), np.float32)
-        gx = np.zeros((height, width), np.float32)
-        gy = np.zeros((height, width), np.float32)
+        # across rows: the Gaussian (for gx) and its derivative (for gy), padded by reflected columns
+        smoothed = np.empty(width + 2 * radius, np.float32)
+        derived = np.empty(width + 2 * radius, np.float32)
+        gx = np.empty(width, np.float32)
+        gy = np.empty(width, np.float32)
+        total = 0.0
+        sum_b = 0.0
+        sum_bb = 0.0
+        sum_ab = 0.0
         for r in range(height):
-            smoothed_inner, derived_inner = smoothed[r, radius:radius + width], derived[r, radius:radius + width]
+            if row_starts[r] == row_starts[r + 1]:
+                continue
+            smoothed[:] = 0.0
+            derived[:] = 0.0
+            smoothed_inner, derived_inner = smoothed[radius:radius + width], derived[radius:radius + width]
             for t in range(taps):
                 line, ws, wd = drr[source_row[r + t]], smooth[t], derivative[t]
                 for c in range(width):
                     smoothed_inner[c] += ws * line[c]
                 for c in range(width):
                     derived_inner[c] += wd * line[c]
-            smoothed_row, derived_row = smoothed[r], derived[r]
             for p in range(radius):
                 left, right = radius - p - 1, radius + width + p  # padded column and the one it reflects
-                smoothed_row[left], derived_row[left] = smoothed_row[radius + p], derived_row[radius + p]
+                smoothed[left], derived[left] = smoothed[radius + p], derived[radius + p]
                 mirror = radius + width - p - 1
-                smoothed_row[right], derived_row[right] = smoothed_row[mirror], derived_row[mirror]
-            # along the row: the derivative of the smoothed image (gx) and the smoothing of the derived one (gy)
-            gx_row, gy_row = gx[r], gy[r]
+                smoothed[right], derived[right] = smoothed[mirror], derived[mirror]
+            # along the row: the derivative of the smoothed row (gx) and the smoothing of the derived one (gy)
+            gx[:] = 0.0
+            gy[:] = 0.0
             for t in range(taps):
                 wd, ws = derivative[t], smooth[t]
                 for c in range(width):
-                    gx_row[c] += wd * smoothed_row[c + t]
+                    gx[c] += wd * smoothed[c + t]
                 for c in range(width):
-                    gy_row[c] += ws * derived_row[c + t]
-        total = 0.0
-        sum_b = 0.0
-        sum_bb = 0.0
-        sum_ab = 0.0
-        for n in range(rows.shape[0]):
-            x, y = gx[rows[n], cols[n]], gy[rows[n], cols[n]]
-            magnitude2 = x * x + y * y
-            dot = x * fixed_gx[n] + y * fixed_gy[n]
-            if magnitude2 > threshold2 and magnitude2 > 1e-30:
-                total += 2.0 * dot * dot / magnitude2 - 1.0
-            sum_b += x + y
-            sum_bb += magnitude2
-            sum_ab += dot * magnitude[n]
+                    gy[c] += ws * derived[c + t]
+            for n in range(row_starts[r], row_starts[r + 1]):
+                x, y = gx[cols[n]], gy[cols[n]]
+                magnitude2 = x * x + y * y
+                dot = x * fixed_gx[n] + y * fixed_gy[n]
+                if magnitude2 > threshold2 and magnitude2 > 1e-30:
+                    total += 2.0 * dot * dot / magnitude2 - 1.0
+                sum_b += x + y
+                sum_bb += magnitude2
+                sum_ab += dot * magnitude[n]
         scores[k] = total
         moving[k, 0] = sum_b
         moving[k, 1] = sum_bb
@@ -692,7 +725,7 @@ class Obstacles:
         index = np.floor((points - origin) / spacing).astype(np.int64)[:, ::-1]
         occupied = np.zeros(tuple(index.max(axis=0) + 3), bool)
         occupied[tuple(index.T)] = True
-        return cls(ndimage.binary_erosion(ndimage.binary_closing(occupied)), origin, spacing)
+        return cls(face_erosion(face_erosion(face_dilation(occupied))), origin, spacing)  # closed, then eroded
 
     def fraction(self, points: np.ndarray, poses: np.ndarray) -> np.ndarray:
         """(K,): the fraction of ``points`` (N, 3) moved by each of ``poses`` (K, 4, 4) that is occupied."""
@@ -1141,17 +1174,21 @@ def overlay_image(image: np.ndarray, geometry: CArmGeometry, bodies: dict, poses
     the Canny edges of each registered fragment's DRR in the same colour."""
     rgb = _window(image).astype(np.float64)
     factor = level.downsample
+    rows, cols = geometry.shape
+    # the full-resolution pixels of coarse pixel (r, c): blocks[r, :, c, :]
+    blocks = rgb.reshape(rows // factor, factor, cols // factor, factor, 3)
     for index, label in enumerate(sorted(bodies)):
         colour = np.array(PALETTE[index % len(PALETTE)], float)
         if label in planned:
             drr = _fragment_drr(bodies[label], planned[label], geometry, factor, level)
-            silhouette = np.kron(drr > 0.1 * drr.max(), np.ones((factor, factor), bool)) if drr.max() > 0 else None
-            if silhouette is not None:
-                rgb[silhouette] = 0.75 * rgb[silhouette] + 0.25 * colour
+            if drr.max() > 0:
+                r, c = np.nonzero(drr > 0.1 * drr.max())
+                blocks[r, :, c, :] = 0.75 * blocks[r, :, c, :] + 0.25 * colour
         drr = _fragment_drr(bodies[label], poses[label], geometry, factor, level)
         if drr.max() <= 0:
             continue
-        rgb[np.kron(_edges(drr), np.ones((factor, factor), bool))] = colour
+        r, c = np.nonzero(_edges(drr))
+        blocks[r, :, c, :] = colour
     return np.round(rgb).astype(np.uint8)
 
 
