@@ -428,6 +428,11 @@ class FixedView:
         return self._scratch
 
     @cached_property
+    def taps(self) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`_gaussian_taps` of ``sigma_px``: the similarity kernel's filters."""
+        return _gaussian_taps(self.sigma_px)
+
+    @cached_property
     def mask_row_starts(self) -> np.ndarray:
         """(rows + 1,): the mask pixels of row r are ``mask_pixels[...][row_starts[r]:row_starts[r + 1]]``
         (they come in row-major order)."""
@@ -590,7 +595,7 @@ def _similarities(view: FixedView, drrs: np.ndarray) -> tuple[np.ndarray, np.nda
     """GO and GC (K,) each of DRRs (K, rows, cols). The same Gaussian-derivative gradients as
     :func:`_gradients` (reflected borders), fused with both sums in one pass per DRR and evaluated only
     at the mask's pixels."""
-    smooth, derivative = _gaussian_taps(view.sigma_px)
+    smooth, derivative = view.taps
     rows, cols, fixed_gx, fixed_gy, magnitude = view.mask_pixels
     go, moving = np.zeros(len(drrs)), np.zeros((len(drrs), 3))
     _similarity_kernel(np.ascontiguousarray(drrs, dtype=np.float32), smooth, derivative, view.mask_row_starts, cols,
