@@ -132,6 +132,10 @@ class RegistrationSettings:
     ``overlap_tolerance``. ``body_searches``: per level (levels beyond the tuple take its last), the
     similarities (:func:`similarity`: "go", "gc" or "go+gc") step 2 searches each body with, one search
     each; the first one's objective keeps the best result. Step 1 and the reliability check use GO.
+    ``depth_block``: where every view's central ray runs within 35 deg of one voxel axis
+    (:func:`depth_axis`), the bodies' voxel blocks are at least this many voxels long along it (1:
+    cubic blocks): at the finest level, where a block is one voxel, half the samples to splat for
+    DRRs a ray cannot tell apart (benchmark notes: longer blocks at the coarser levels cost accuracy).
     ``chunk``: candidates whose DRRs are held in memory at once."""
     levels: tuple = (Level(8, 3.0, 40, 4.0, 4.0, 20), Level(4, 2.0, 20, 1.0, 1.0, 20), Level(2, 1.0, 12, 0.5, 0.5, 20))
     geometry_sigma_mm: float = 8.0
@@ -150,6 +154,7 @@ class RegistrationSettings:
     overlap_weight: float = 5.0
     overlap_tolerance: float = 0.005
     body_searches: tuple = (("gc", "go"), ("gc",))
+    depth_block: int = 2
     chunk: int = 25
     seed: int = 0
 
@@ -171,11 +176,12 @@ class Body:
     points: np.ndarray
     weights: np.ndarray
     centroid: np.ndarray
-    spacing_mm: float = 0.0  # the largest side of the voxel blocks a sample stands for
+    spacing_mm: float = 0.0  # the largest side of the voxel blocks a sample stands for, across the depth axis
 
 
 def sample_body(labels: sitk.Image, values, spacing_mm: float, ct: sitk.Image | None = None,
-                label: int | None = None, within: tuple | None = None, rim: bool = True) -> Body:
+                label: int | None = None, within: tuple | None = None, rim: bool = True,
+                depth: tuple[int, int] | None = None) -> Body:
     """Samples of the union of label ``values``: voxel blocks of about ``spacing_mm`` each become one
     point at the block's density-weighted mean position, weighted by its attenuation x volume (the
     CT's attenuation above soft tissue inside the body, or a constant bone value without a CT). The
@@ -184,9 +190,10 @@ def sample_body(labels: sitk.Image, values, spacing_mm: float, ct: sitk.Image | 
     least half bone leaves out but an X-ray sees: the unlabelled voxels that share a face with it and
     with no other label, weighted by their own attenuation above soft tissue (none below). Without it
     the DRR's edges sit inside the image's (module doc).
-    ``within``: (k, j, i) slices known to hold every voxel of ``values`` (only they are searched)."""
+    ``within``: (k, j, i) slices known to hold every voxel of ``values`` (only they are searched).
+    ``depth``: (array axis, n): blocks at least n voxels long along that axis (:func:`depth_axis`)."""
     index, density = body_voxels(labels, values, ct, within, rim)
-    return block_samples(labels, index, density, spacing_mm, label if label is not None else min(values))
+    return block_samples(labels, index, density, spacing_mm, label if label is not None else min(values), depth)
 
 
 def body_voxels(labels: sitk.Image, values, ct: sitk.Image | None = None, within: tuple | None = None,
@@ -213,10 +220,15 @@ def body_voxels(labels: sitk.Image, values, ct: sitk.Image | None = None, within
 
 
 def block_samples(labels: sitk.Image, index: np.ndarray, density: np.ndarray, spacing_mm: float,
-                  label: int) -> Body:
+                  label: int, depth: tuple[int, int] | None = None) -> Body:
     """The :class:`Body` of voxels ``index`` (N, 3) (k, j, i) of ``labels``' grid with ``density`` (N,),
-    one sample per block of about ``spacing_mm`` (:func:`sample_body`)."""
+    one sample per block of about ``spacing_mm``; with ``depth`` = (array axis, n), blocks at least n
+    voxels long along that axis (:func:`sample_body`)."""
     factors = np.array([max(1, int(round(spacing_mm / s))) for s in labels.GetSpacing()][::-1])  # (k, j, i)
+    sides = factors * np.array(labels.GetSpacing()[::-1])
+    if depth is not None:
+        sides[depth[0]] = 0.0  # the spacing that matters (smoothing_px) is the one across the rays
+        factors[depth[0]] = max(factors[depth[0]], depth[1])
     columns = [np.ascontiguousarray(index[:, a]) for a in range(3)]  # column-wise work is several times faster
     blocks = [(c - c.min()) // f if f > 1 else c - c.min() for c, f in zip(columns, factors)]
     extent = [int(b.max()) + 1 for b in blocks]
@@ -226,8 +238,7 @@ def block_samples(labels: sitk.Image, index: np.ndarray, density: np.ndarray, sp
     points = apply_transform(index_to_physical_matrix(labels), mean_kji[:, ::-1])
     weights = total * np.prod(labels.GetSpacing())
     centroid = weights @ points / weights.sum()
-    return Body(label, points.astype(np.float32), weights.astype(np.float32), centroid,
-                float(np.max(factors * np.array(labels.GetSpacing()[::-1]))))
+    return Body(label, points.astype(np.float32), weights.astype(np.float32), centroid, float(np.max(sides)))
 
 
 def _rank(key: np.ndarray, size: int) -> np.ndarray:
@@ -243,14 +254,27 @@ def _rank(key: np.ndarray, size: int) -> np.ndarray:
     return np.unique(key, return_inverse=True)[1]
 
 
+def depth_axis(image: sitk.Image, geometries: list[CArmGeometry], max_angle_deg: float = 35.0) -> int | None:
+    """The array axis (0 = k, 1 = j, 2 = i) of ``image``'s grid that lies within ``max_angle_deg`` of
+    every view's central ray, or None. A DRR cannot tell apart voxels on one ray, so along this axis
+    voxel blocks may be longer than across it (:class:`Sampler` ``depth``): for AP and inlet (30 deg
+    apart) the posterior-anterior axis. At 35 deg from a ray, two neighbours along the axis project
+    0.57 voxel apart, about the finest level's smoothing (half a sample)."""
+    axes = np.asarray(image.GetDirection(), float).reshape(3, 3).T[::-1]  # rows: physical directions of k, j, i
+    cosines = np.abs(axes @ np.array([g.view_direction for g in geometries]).T).min(axis=1)
+    best = int(np.argmax(cosines))
+    return best if cosines[best] >= np.cos(np.radians(max_angle_deg)) - 1e-9 else None
+
+
 class Sampler:
     """:func:`sample_body` of one label map (and CT) with memory: several steps sample the same bodies
     at the same spacing, and the same bodies at several spacings (their voxels are found once).
     ``sampler(values, spacing_mm, label=None, weighted=True, rim=True)``: every body of a CT-weighted DRR
-    carries its rim, moved or not (the X-ray sees all of a bone)."""
+    carries its rim, moved or not (the X-ray sees all of a bone). ``depth``: (array axis, n) along which
+    every block is at least n voxels long (:func:`depth_axis`; None: cubic blocks)."""
 
-    def __init__(self, labels: sitk.Image, ct: sitk.Image | None = None):
-        self.labels, self.ct, self.cache, self.voxels = labels, ct, {}, {}
+    def __init__(self, labels: sitk.Image, ct: sitk.Image | None = None, depth: tuple[int, int] | None = None):
+        self.labels, self.ct, self.depth, self.cache, self.voxels = labels, ct, depth, {}, {}
         # each label's bounding box, found in one pass, so a body is looked for only where it is
         self.boxes = {label: box for label, box in enumerate(ndimage.find_objects(sitk.GetArrayViewFromImage(labels)),
                                                              start=1) if box is not None}
@@ -268,7 +292,7 @@ class Sampler:
                 self.voxels[values, weighted, rim] = body_voxels(self.labels, values, self.ct if weighted else None,
                                                                  within, rim)
             self.cache[key] = block_samples(self.labels, *self.voxels[values, weighted, rim], spacing_mm,
-                                            label if label is not None else min(values))
+                                            label if label is not None else min(values), self.depth)
         return self.cache[key]
 
 
@@ -929,7 +953,7 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
     started at its preoperative pose (module doc). ``ct``: CT-weighted DRRs (else binary). ``sample``:
     a :class:`Sampler` of ``labels`` and ``ct`` to share the bodies' samples with the caller."""
     _check_views(views)
-    sample = sample or Sampler(labels, ct)
+    sample = sample or Sampler(labels, ct, _depth(labels, [g for _, g in views], settings))
     present = sample.present
     reference = [v for v in present if v in set(reference_labels)]
     if not reference:
@@ -1001,6 +1025,12 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
             result.reliable[label] = False
     result.seconds = dict(timer.seconds, total=timer.total)
     return result
+
+
+def _depth(labels: sitk.Image, geometries: list[CArmGeometry], settings: RegistrationSettings):
+    """The :class:`Sampler`'s ``depth`` for these views: (:func:`depth_axis`, ``settings.depth_block``)."""
+    axis = depth_axis(labels, geometries)
+    return None if axis is None or settings.depth_block == 1 else (axis, settings.depth_block)
 
 
 def _require(view: FixedView | None, index: int, reference) -> FixedView:
@@ -1253,7 +1283,7 @@ def register_files(labels_path, views, out_dir, plan_dir=None, ct_path=None, ove
         ct = io.read_image(ct_path)
         io.check_same_grid(ct, labels, str(ct_path), str(labels_path))
     plan = read_plan(plan_dir) if plan_dir is not None else None
-    sample = Sampler(labels, ct)
+    sample = Sampler(labels, ct, _depth(labels, [g for _, _, g in loaded], settings))
     present = sample.present
     if reference is None:
         reference = reference_fragments(present, plan)

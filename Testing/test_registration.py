@@ -144,6 +144,32 @@ def test_body_takes_its_partial_volume_rim_from_the_ct(phantom):
     assert len(reg.sample_body(labels, [1], 1.5).points) == one.sum()
 
 
+def test_voxel_blocks_lengthen_along_the_depth_the_views_share(phantom):
+    ct, labels = phantom  # index axes turned 17 deg about z: j runs 17 deg from the AP ray
+    ap = nominal_view("ap", (0.0, 0.0, 0.0), shape=(96, 96), pixel_size_mm=2.4)
+    assert reg.depth_axis(labels, [ap]) == 1
+    assert reg.depth_axis(labels, [ap, nominal_view("inlet", (0.0, 0.0, 0.0), tilt_deg=15.0)]) == 1
+    assert reg.depth_axis(labels, [ap, nominal_view("lao60", (0.0, 0.0, 0.0))]) is None
+    cubic = reg.sample_body(labels, [1], 1.5, ct)
+    deep = reg.sample_body(labels, [1], 1.5, ct, depth=(1, 2))
+    assert len(deep.points) < 0.55 * len(cubic.points)
+    assert deep.weights.sum() == pytest.approx(cubic.weights.sum(), rel=1e-6)
+    np.testing.assert_allclose(deep.centroid, cubic.centroid, atol=1e-6)
+    assert deep.spacing_mm == cubic.spacing_mm == 1.5  # the spacing across the rays sets the smoothing
+    coarse = reg.sample_body(labels, [1], 3.0, ct, depth=(1, 2))  # blocks of two voxels already
+    np.testing.assert_array_equal(coarse.points, reg.sample_body(labels, [1], 3.0, ct).points)
+
+    fine = nominal_view("ap", (0.0, 0.0, 0.0), shape=(192, 192), pixel_size_mm=1.2)
+
+    def edges(body):  # the DRR's gradient magnitude, smoothed as the registration smooths it
+        drr = reg.splat_drrs([body], np.eye(4)[None, None], fine.projection_matrix, fine.shape, fine.pixel_size)[0]
+        return np.hypot(*reg._gradients(drr, reg.smoothing_px(body.spacing_mm, fine, body.centroid)))
+    reference = edges(cubic)
+    difference = np.abs(edges(deep) - reference).sum() / reference.sum()
+    across = np.abs(edges(reg.sample_body(labels, [1], 1.5, ct, depth=(2, 2))) - reference).sum() / reference.sum()
+    assert difference < 0.05 and across > 5 * difference  # merged along the ray, the edges barely move
+
+
 def test_sampler_searches_label_boxes_only_and_samples_the_same(phantom):
     ct, labels = phantom
     sampler = reg.Sampler(labels, ct)

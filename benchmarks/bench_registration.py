@@ -593,7 +593,8 @@ def table(results: list[dict], names, settings: RegistrationSettings, started: s
              f"population, sigma mm, sigma deg, max generations), geometry sigma {settings.geometry_sigma_mm} mm / "
              f"{settings.geometry_sigma_deg} deg, geometry searches per level {settings.geometry_starts}, the bodies' "
              f"similarities per level {settings.body_searches} (the first picks), 9-DoF refinement "
-             f"{tuple(vars(settings.refine_geometry).values()) if settings.refine_geometry else 'off'}.", "",
+             f"{tuple(vars(settings.refine_geometry).values()) if settings.refine_geometry else 'off'}, voxel blocks "
+             f"at least {settings.depth_block} voxels long along the views' common depth axis.", "",
              "Errors of the dislocated fragments (mean +- SD over fragments):", "",
              "| category | fragments | translation mm | rotation deg | median mm / deg | success (<5 mm, <5 deg) "
              "| flagged reliable |", "|---|---|---|---|---|---|---|"]
