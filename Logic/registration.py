@@ -63,7 +63,9 @@ than at its true pose (case_008 of the benchmark: GO 0.27 there against 0.15 at 
 search left a nearly correct start for poses 10-20 mm away.
 
 Run time: splatting and the GO sum are compiled loops (numba) over the population's candidates, shared
-out among the cores (``NUMBA_NUM_THREADS``; the study's workers set it to their share of the cores).
+out among the cores (``NUMBA_NUM_THREADS``; the study's workers set it to their share of the cores). A
+ray cannot tell apart the voxels along it, so where the views share a depth axis the voxel blocks are
+longer along it (``depth_block``): half the samples at the finest level.
 
 Matrices compose right to left (README): the guidance for fragment n with reference bone o is
 ``G(n) = T_3D2D(o) @ T(n) @ inverse(T_3D2D(n))``, the motion still to apply to the fragment at its
@@ -136,7 +138,10 @@ class RegistrationSettings:
     (:func:`depth_axis`), the bodies' voxel blocks are at least this many voxels long along it (1:
     cubic blocks): at the finest level, where a block is one voxel, half the samples to splat for
     DRRs a ray cannot tell apart (benchmark notes: longer blocks at the coarser levels cost accuracy).
-    ``chunk``: candidates whose DRRs are held in memory at once."""
+    At the last level a fragment smaller than ``small_fragment_ml`` is searched for up to
+    ``small_fragment_generations`` generations: its pose is the least determined, its search the
+    slowest to converge, and its samples the fewest. ``chunk``: candidates whose DRRs are held in memory
+    at once."""
     levels: tuple = (Level(8, 3.0, 40, 4.0, 4.0, 20), Level(4, 2.0, 20, 1.0, 1.0, 20), Level(2, 1.0, 12, 0.5, 0.5, 20))
     geometry_sigma_mm: float = 8.0
     geometry_sigma_deg: float = 2.0
@@ -155,6 +160,8 @@ class RegistrationSettings:
     overlap_tolerance: float = 0.005
     body_searches: tuple = (("gc", "go"), ("gc",))
     depth_block: int = 2
+    small_fragment_ml: float = 50.0
+    small_fragment_generations: int = 60
     chunk: int = 25
     seed: int = 0
 
@@ -177,6 +184,7 @@ class Body:
     weights: np.ndarray
     centroid: np.ndarray
     spacing_mm: float = 0.0  # the largest side of the voxel blocks a sample stands for, across the depth axis
+    volume_ml: float = 0.0  # of the voxels the samples stand for
 
 
 def sample_body(labels: sitk.Image, values, spacing_mm: float, ct: sitk.Image | None = None,
@@ -238,7 +246,8 @@ def block_samples(labels: sitk.Image, index: np.ndarray, density: np.ndarray, sp
     points = apply_transform(index_to_physical_matrix(labels), mean_kji[:, ::-1])
     weights = total * np.prod(labels.GetSpacing())
     centroid = weights @ points / weights.sum()
-    return Body(label, points.astype(np.float32), weights.astype(np.float32), centroid, float(np.max(sides)))
+    return Body(label, points.astype(np.float32), weights.astype(np.float32), centroid, float(np.max(sides)),
+                len(index) * float(np.prod(labels.GetSpacing())) / 1000.0)
 
 
 def _rank(key: np.ndarray, size: int) -> np.ndarray:
@@ -617,8 +626,8 @@ def similarity(view: FixedView, drrs: np.ndarray, measure: str = "go") -> np.nda
 
 def _similarities(view: FixedView, drrs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """GO and GC (K,) each of DRRs (K, rows, cols). The same Gaussian-derivative gradients as
-    :func:`_gradients` (reflected borders), fused with both sums in one pass per DRR and evaluated only
-    at the mask's pixels."""
+    :func:`_gradients` (reflected borders), computed only in the rows that hold mask pixels and summed
+    at those pixels in the same pass."""
     smooth, derivative = view.taps
     rows, cols, fixed_gx, fixed_gy, magnitude = view.mask_pixels
     go, moving = np.zeros(len(drrs)), np.zeros((len(drrs), 3))
@@ -1002,7 +1011,11 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
                                                      max(level.sample_mm, 2.0))) if settings.overlap_weight else None
                     # a search per similarity of the level; the first one's objective picks among them
                     searches = settings.searches_at(number)
-                    solved = [solve_rigid(fixed, [bodies[index]], poses[index][None], level, settings,
+                    search = level
+                    if number == len(settings.levels) - 1 and bodies[index].volume_ml < settings.small_fragment_ml:
+                        search = replace(level, max_generations=max(level.max_generations,
+                                                                    settings.small_fragment_generations))
+                    solved = [solve_rigid(fixed, [bodies[index]], poses[index][None], search, settings,
                                           level.sigma_mm, level.sigma_deg, seed + index, bound, obstacles, measure)
                               for measure in searches]
                     found = np.stack([pose for pose, _, _ in solved])

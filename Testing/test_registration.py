@@ -112,6 +112,7 @@ def test_samples_sit_at_the_voxels_mean_position(phantom):
     assert len(coarse.points) < len(fine.points) / 30
     np.testing.assert_allclose(coarse.centroid, fine.centroid, atol=1e-3)
     assert coarse.weights.sum() == pytest.approx(fine.weights.sum(), rel=1e-5)
+    assert fine.volume_ml == coarse.volume_ml == pytest.approx(30 * 20 * 30 * 1.5 ** 3 / 1000)  # the block of label 1
 
 
 def test_body_takes_its_partial_volume_rim_from_the_ct(phantom):

@@ -90,6 +90,51 @@ def run_case(folder: Path, settings: RegistrationSettings, names=("ap", "inlet")
 
 
 NOTES = """
+## Session 15: a third faster on this machine; longer blocks along the rays; more generations for small fragments
+
+Same machine as session 14 (AMD EPYC, Zen 3, 2 cores). All 40 cases are now simulated on it (13-39 this
+session), so the table above is the first 40-case run of this machine; session 13's (0.54 / 0.50, 7.62 s)
+was of another machine and its own cases.
+
+**Time** (profiled with pyinstrument and cProfile; kernel inputs captured from case 1 and timed alone):
+- The similarity kernel gathered the Gaussian-derivative taps at each mask pixel (scalar loads). It now
+  filters each DRR row by row in contiguous passes that vectorise: across rows the Gaussian and its
+  derivative, then along the row the derivative of the first (gx) and the smoothing of the second (gy).
+  Captured calls: 0.205 -> 0.10 s on 2 cores, results equal to 1e-7.
+- DRRs are splatted into a scratch array kept with each view (fresh pages cost 20-30% of the splat).
+- Python overhead, each with identical results: voxel blocks ranked without sorting (block_samples
+  2-3x faster), obstacle grids and footprints closed by slicing instead of scipy's morphology (80 -> 16 ms
+  per grid), overlays painted through a block view instead of np.kron masks (0.36 -> 0.24 s per view).
+- Where every view's central ray runs within 35 deg of one voxel axis (AP and inlet: posterior-anterior),
+  voxel blocks are at least two voxels long along it (`depth_block`): the finest level splats half the
+  samples. Interleaved A/B on cases 1-8, idle machine: 10.29 -> 8.71 s. Errors on cases 0-16 (42
+  fragments): 0.64 / 0.44 -> 0.57 / 0.44 mm / deg, geometry 0.39 -> 0.37 mm. Blocks twice as long at
+  every level instead: 0.85 / 0.65 (fragments < 50 mL 1.23 deg), not used.
+- The session's code from start to end, cases 0-8 (22 fragments) run back to back on the idle machine,
+  before the small-fragment change below: 0.56 / 0.46 -> 0.58 / 0.45 mm / deg, **12.86 -> 8.72 s wall
+  (23.5 -> 16.0 CPU s)**.
+
+**Rotation.** A fragment under 50 mL is now searched for up to 60 generations at the last level
+(`small_fragment_generations`; session 13 found its single search had not converged). 40 cases:
+
+| last-level generations for fragments < 50 mL | mean mm / deg | < 50 mL deg | >= 50 mL deg | wall s |
+|---|---|---|---|---|
+| 20 (as the others) | 0.59 / 0.555 | 0.93 | 0.32 | 8.62 |
+| 60 (now) | 0.57 / 0.519 | 0.84 | 0.32 | 8.59 |
+| 100 | 0.57 / 0.518 | 0.84 | 0.32 | 9.55 |
+
+So 60 generations converge them; the rest is the objective, not the search. What is left is rotation
+out of the image plane of both views: AP and inlet both hold the patient's left-right axis in their
+image planes, so a fragment's turn about that axis shows only as foreshortening and parallax (in the
+per-view split, out-of-plane 0.4 deg against in-plane 0.15 deg).
+
+**Measured and not kept.**
+- The geometry's finest level with `sample_mm` 1.5: blocks are whole voxels and 1.5 rounds to 2, so
+  this is 8x fewer samples, not 3.4x: geometry 0.415 -> 0.494 mm, fragments 0.61 -> 0.79 mm (cases 0-11).
+- The fixed image's high-pass blur by ITK's recursive Gaussian (3x faster than scipy's at 30 px): cases
+  0-11 went 0.615 / 0.458 -> 0.819 / 0.515. Its border handling differs from scipy's reflection, and
+  single fragments moved by up to 2 mm: the searches are sensitive to small changes of the fixed image.
+
 ## Session 14: the same code on a slower machine
 
 No registration change. This session's machine (AMD EPYC, 2.45 GHz, 2 cores) is slower than session
@@ -594,7 +639,9 @@ def table(results: list[dict], names, settings: RegistrationSettings, started: s
              f"{settings.geometry_sigma_deg} deg, geometry searches per level {settings.geometry_starts}, the bodies' "
              f"similarities per level {settings.body_searches} (the first picks), 9-DoF refinement "
              f"{tuple(vars(settings.refine_geometry).values()) if settings.refine_geometry else 'off'}, voxel blocks "
-             f"at least {settings.depth_block} voxels long along the views' common depth axis.", "",
+             f"at least {settings.depth_block} voxels long along the views' common depth axis, fragments under "
+             f"{settings.small_fragment_ml:g} mL searched for up to {settings.small_fragment_generations} generations "
+             "at the last level.", "",
              "Errors of the dislocated fragments (mean +- SD over fragments):", "",
              "| category | fragments | translation mm | rotation deg | median mm / deg | success (<5 mm, <5 deg) "
              "| flagged reliable |", "|---|---|---|---|---|---|---|"]
