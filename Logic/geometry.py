@@ -291,6 +291,16 @@ def face_erosion(mask: np.ndarray) -> np.ndarray:
     return shrunk
 
 
+def face_closing(mask: np.ndarray, iterations: int = 1) -> np.ndarray:
+    """:func:`face_dilation` then :func:`face_erosion`, each ``iterations`` times
+    (``ndimage.binary_closing``'s default, by slicing)."""
+    for _ in range(iterations):
+        mask = face_dilation(mask)
+    for _ in range(iterations):
+        mask = face_erosion(mask)
+    return mask
+
+
 def box_image(array: np.ndarray, reference: sitk.Image, box: tuple | None = None) -> sitk.Image:
     """``array`` (z, y, x) as an image on the part ``box`` of ``reference``'s grid (the whole grid when
     None): spacing and direction of ``reference``, origin at the box's first voxel."""

@@ -88,7 +88,7 @@ from scipy import ndimage
 
 from fracture_reduction.logic import io
 from fracture_reduction.logic.errors import InputError
-from fracture_reduction.logic.geometry import (anatomical_terms, apply_transform, check_rigid, compose, face_dilation,
+from fracture_reduction.logic.geometry import (anatomical_terms, apply_transform, check_rigid, compose, face_closing,
                                                 face_erosion, index_to_physical_matrix, invert, partial_volume_rim,
                                                 rigid_matrix, transform_error)
 from fracture_reduction.logic.optimise import cma_minimise
@@ -498,15 +498,8 @@ def _footprint(bodies: list[Body], poses: np.ndarray, geometry: CArmGeometry, cl
         pixels = np.round(homogeneous[front, :2] / homogeneous[front, 2:]).astype(np.int64)
         inside = (pixels[:, 0] >= 0) & (pixels[:, 0] < cols) & (pixels[:, 1] >= 0) & (pixels[:, 1] < rows)
         image[pixels[inside, 1], pixels[inside, 0]] = True
-
-    def close(part):  # ndimage.binary_closing(part, iterations=closing), by slicing
-        for _ in range(closing):
-            part = face_dilation(part)
-        for _ in range(closing):
-            part = face_erosion(part)
-        return part
     # the closing of a window that holds every pixel it can reach equals the whole image's
-    return _in_window(image, 2 * closing + 1, close)
+    return _in_window(image, 2 * closing + 1, lambda part: face_closing(part, closing))
 
 
 def _near(mask: np.ndarray, distance_px: float) -> np.ndarray:
@@ -763,7 +756,7 @@ class Obstacles:
         index = np.floor((points - origin) / spacing).astype(np.int64)[:, ::-1]
         occupied = np.zeros(tuple(index.max(axis=0) + 3), bool)
         occupied[tuple(index.T)] = True
-        return cls(face_erosion(face_erosion(face_dilation(occupied))), origin, spacing)  # closed, then eroded
+        return cls(face_erosion(face_closing(occupied)), origin, spacing)
 
     def fraction(self, points: np.ndarray, poses: np.ndarray) -> np.ndarray:
         """(K,): the fraction of ``points`` (N, 3) moved by each of ``poses`` (K, 4, 4) that is occupied."""

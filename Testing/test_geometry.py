@@ -132,3 +132,13 @@ def test_mirror_matrix_reflects_across_plane():
     mirror = g.mirror_matrix([1.0, 0.0, 0.0], [2.0, 0.0, 0.0])
     np.testing.assert_allclose(g.apply_transform(mirror, [[5.0, 1.0, 1.0]]), [[-1.0, 1.0, 1.0]])
     assert np.linalg.det(mirror[:3, :3]) == pytest.approx(-1.0)
+
+
+def test_face_morphology_equals_scipys_default_by_slicing():
+    from scipy import ndimage
+    rng = np.random.default_rng(3)
+    for shape in ((30, 20, 25), (7, 9), (1, 5, 6)):
+        mask = rng.random(shape) < 0.5
+        np.testing.assert_array_equal(g.face_dilation(mask), ndimage.binary_dilation(mask))
+        np.testing.assert_array_equal(g.face_erosion(mask), ndimage.binary_erosion(mask))  # the border erodes
+        np.testing.assert_array_equal(g.face_closing(mask, 2), ndimage.binary_closing(mask, iterations=2))
