@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import sys
 
 from fracture_reduction import __version__
@@ -98,6 +99,9 @@ def _setup_register(parser):
     parser.add_argument("--ct", help="the preoperative CT: DRRs weighted by bone density instead of binary")
     parser.add_argument("--known-geometry", action="store_true",
                         help="the geometry files are exact (calibrated or tracked C-arm): solve the fragments only")
+    parser.add_argument("--image-blur", type=float, metavar="MM",
+                        help="the fluoroscopy's own blur (Gaussian sigma, mm at the patient: focal spot, detector) "
+                             "that DRRs lack (default: RegistrationSettings.image_blur_mm)")
     _add_common_output(parser, "registration folder")
 
 
@@ -182,7 +186,12 @@ def run_register(args) -> int:
     if len(args.views) not in (2, 4):
         raise InputError(f"--views {' '.join(args.views)}: give one or two pairs IMAGE GEOMETRY.json")
     views = list(zip(args.views[0::2], args.views[1::2]))
-    settings = RegistrationSettings(known_geometry=args.known_geometry)
+    overrides = {}
+    if args.image_blur is not None:
+        if not math.isfinite(args.image_blur) or args.image_blur < 0:
+            raise InputError(f"--image-blur {args.image_blur}: must be a finite number of mm >= 0")
+        overrides["image_blur_mm"] = args.image_blur
+    settings = RegistrationSettings(known_geometry=args.known_geometry, **overrides)
     folder = register_files(args.labels, views, args.out, plan_dir=args.plan, ct_path=args.ct, overwrite=args.overwrite,
                             settings=settings)
     print(f"registration written to {folder}")

@@ -22,7 +22,12 @@ on a region of interest around the optimised bodies only.
 
 Resolution: a splatted DRR is only as fine as its samples; its gradients show the sample grid
 (ripple) unless both images are smoothed by about half the projected sample spacing
-(:func:`smoothing_px`). That smoothing is what makes GO peak at the true pose.
+(:func:`smoothing_px`). That smoothing is what makes GO peak at the true pose. The X-ray image is also
+blurred by what the DRR of point samples leaves out (a real C-arm's focal spot and detector; in the
+simulated cases the interpolations that moved the fragments and cast the rays), so the DRR's gradients
+are smoothed by ``image_blur_mm`` more than the image's. Without it the similarity peaked away from the
+truth: searched from the true pose with the geometry known, fragments under 50 mL came to rest 0.70 deg
+away on average, 0.52 with 0.4 mm (benchmark notes, session 16).
 
 Partial volume: a label map holds the voxels at least half bone, but the X-ray also sees the bone in
 the voxels just outside. Every body is therefore sampled with that rim (:func:`sample_body` ``rim``,
@@ -138,6 +143,8 @@ class RegistrationSettings:
     (:func:`depth_axis`), the bodies' voxel blocks are at least this many voxels long along it (1:
     cubic blocks): at the finest level, where a block is one voxel, half the samples to splat for
     DRRs a ray cannot tell apart (benchmark notes: longer blocks at the coarser levels cost accuracy).
+    ``image_blur_mm``: the fluoroscopy's own blur (Gaussian sigma, mm at the bodies) that a DRR of point
+    samples lacks; the DRRs' gradients are taken with that much more smoothing than the image's.
     At the last level a fragment smaller than ``small_fragment_ml`` is searched for up to
     ``small_fragment_generations`` generations: its pose is the least determined, its search the
     slowest to converge, and its samples the fewest. ``chunk``: candidates whose DRRs are held in memory
@@ -160,6 +167,7 @@ class RegistrationSettings:
     overlap_tolerance: float = 0.005
     body_searches: tuple = (("gc", "go"), ("gc",))
     depth_block: int = 2
+    image_blur_mm: float = 0.4
     small_fragment_ml: float = 50.0
     small_fragment_generations: int = 60
     chunk: int = 25
@@ -434,7 +442,7 @@ class FixedView:
     geometry: CArmGeometry            # the binned detector (whole)
     offset: tuple                     # (col, row) of the ROI's first pixel
     shape: tuple                      # ROI (rows, cols)
-    sigma_px: float
+    sigma_px: float                   # of the DRRs' gradients (the image's: less by its own blur)
     gx: np.ndarray
     gy: np.ndarray
     mask: np.ndarray
@@ -547,6 +555,8 @@ def prepare_view(binned: np.ndarray, geometry: CArmGeometry, level: Level, setti
                         weights=[b.weights.sum() for b in moving])
     # the samples' true spacing: voxel blocks are whole voxels, so it can differ from level.sample_mm
     sigma = smoothing_px(max(max(b.spacing_mm for b in moving), level.sample_mm), coarse, center)
+    # a DRR of point samples lacks the image's own blur: its gradients are smoothed by that much more
+    sigma_drr = float(np.hypot(sigma, settings.image_blur_mm * magnification(coarse, center) / coarse.pixel_size))
     margin = settings.margin_mm * magnification(coarse, center) / coarse.pixel_size
     region = _near(_footprint(moving, poses, coarse), margin)
     if hidden:
@@ -556,12 +566,12 @@ def prepare_view(binned: np.ndarray, geometry: CArmGeometry, level: Level, setti
     if not region.any():
         return None
     rows_any, cols_any = np.flatnonzero(region.any(axis=1)), np.flatnonzero(region.any(axis=0))
-    pad = int(np.ceil(3 * sigma))
+    pad = int(np.ceil(3 * sigma_drr))
     r0, r1 = max(rows_any[0] - pad, 0), min(rows_any[-1] + pad + 1, coarse.shape[0])
     c0, c1 = max(cols_any[0] - pad, 0), min(cols_any[-1] + pad + 1, coarse.shape[1])
     # filter a window around the ROI wide enough for both filters' taps: the ROI's values are the whole image's
     scale_px = settings.highpass_mm * magnification(coarse, center) / coarse.pixel_size
-    reach = _radius(sigma) + (_radius(scale_px) if settings.highpass_mm else 0)
+    reach = _radius(sigma_drr) + (_radius(scale_px) if settings.highpass_mm else 0)
     w_r0, w_c0 = max(r0 - reach, 0), max(c0 - reach, 0)
     window = binned[w_r0:min(r1 + reach, coarse.shape[0]), w_c0:min(c1 + reach, coarse.shape[1])]
     if settings.highpass_mm:  # soft tissue's smooth ramps (the body outline) are no bone edges
@@ -569,11 +579,11 @@ def prepare_view(binned: np.ndarray, geometry: CArmGeometry, level: Level, setti
     gx, gy = _gradients(window, sigma)
     roi = (slice(r0 - w_r0, r1 - w_r0), slice(c0 - w_c0, c1 - w_c0))
     gx, gy, region = gx[roi], gy[roi], region[r0:r1, c0:c1]
-    view = FixedView(coarse, (c0, r0), (r1 - r0, c1 - c0), sigma, gx, gy, region)
+    view = FixedView(coarse, (c0, r0), (r1 - r0, c1 - c0), sigma_drr, gx, gy, region)
     if still:
         background = splat_drrs(list(still), np.tile(np.eye(4), (1, len(still), 1, 1)), view.projection(),
                                 view.shape, coarse.pixel_size)[0]
-        bx, by = _gradients(background, sigma)
+        bx, by = _gradients(background, sigma_drr)
         view.background_scale = _intensity_scale(gx, gy, bx, by, region)
         gx, gy = gx - view.background_scale * bx, gy - view.background_scale * by
     magnitude = np.hypot(gx, gy)
@@ -581,7 +591,7 @@ def prepare_view(binned: np.ndarray, geometry: CArmGeometry, level: Level, setti
     view.gx, view.gy = gx / np.maximum(magnitude, 1e-12), gy / np.maximum(magnitude, 1e-12)
     view.magnitude = magnitude
     drr = splat_drrs(moving, poses[None], view.projection(), view.shape, coarse.pixel_size)[0]
-    gxm, gym = _gradients(drr, sigma)
+    gxm, gym = _gradients(drr, sigma_drr)
     view.moving_threshold = settings.moving_fraction * float(np.hypot(gxm, gym).max())
     return view
 

@@ -83,6 +83,8 @@ def test_bad_input_on_the_command_line_is_one_line_and_exit_2(tmp_path):
     (["segment", "{tmp}/no_ct.nii.gz", "{tmp}/seeds.csv", "--out", "{tmp}/out.nii.gz"], "no_ct.nii.gz"),
     (["plan", "{tmp}/labels.nii.gz", "--out", "{tmp}/plan"], "needs a template"),
     (["register", "{tmp}/labels.nii.gz", "--views", "a.mha", "a.json", "b.mha", "--out", "{tmp}/reg"], "one or two pairs"),
+    (["register", "{tmp}/labels.nii.gz", "--views", "a.mha", "a.json", "--image-blur", "-0.5", "--out", "{tmp}/reg"],
+     "--image-blur -0.5"),
     (["atlas", "build", "{tmp}/no_atlas", "--out", "{tmp}/template"], "does not exist"),
     (["study", "--atlas", "builtin", "--categories", "tripartite", "--out", "{tmp}/study"], "category tripartite"),
 ])

@@ -285,6 +285,27 @@ def test_gradient_orientation_peaks_at_the_true_pose(phantom):
     assert np.all(scores[0] > scores[1:] + 0.02), scores
 
 
+def test_drr_gradients_take_on_the_image_s_own_blur(phantom):
+    """A DRR of point samples is sharper than an X-ray image: at the true pose the DRR's gradients match
+    the image's best (GC 1) when they are smoothed by the image's own blur on top of the shared sigma."""
+    ct, labels = phantom
+    geometry = nominal_view("ap", (0.0, 0.0, 0.0), shape=(128, 128), pixel_size_mm=1.8)
+    level = reg.Level(1, 1.5, 10, 1.0, 1.0, 10)
+    body = [reg.sample_body(labels, [1, 2], level.sample_mm, ct)]
+    identity = np.eye(4)[None, None]
+    drr = reg.splat_drrs(body, identity, geometry.projection_matrix, geometry.shape, geometry.pixel_size)[0]
+    blur_mm = 1.5
+    image = ndimage.gaussian_filter(drr, blur_mm * reg.magnification(geometry, body[0].centroid) / geometry.pixel_size)
+
+    def gc(image_blur_mm):
+        settings = reg.RegistrationSettings(image_blur_mm=image_blur_mm, highpass_mm=0.0)
+        view = reg.prepare_view(image, geometry, level, settings, body, identity[0])
+        return reg._score([view], body, identity, [view.projection()], 1, "gc")[0]
+    scores = {b: gc(b) for b in (0.0, 0.75, blur_mm, 3.0)}
+    assert scores[blur_mm] > 0.99, scores
+    assert scores[0.0] < scores[0.75] < scores[blur_mm] and scores[3.0] < scores[blur_mm], scores
+
+
 def test_geometry_step_recovers_the_c_arm_placement(scene, registered):
     labels = scene["labels"]
     points = reg.sample_body(labels, [1, 11], 4.0).points.astype(float)
