@@ -146,8 +146,10 @@ class RegistrationSettings:
     ``image_blur_mm``: the fluoroscopy's own blur (Gaussian sigma, mm at the bodies) that a DRR of point
     samples lacks; the DRRs' gradients are taken with that much more smoothing than the image's.
     At the last level a fragment smaller than ``small_fragment_ml`` is searched for up to
-    ``small_fragment_generations`` generations: its pose is the least determined, its search the
-    slowest to converge, and its samples the fewest. ``chunk``: candidates whose DRRs are held in memory
+    ``small_fragment_generations`` generations, and once more with the wider step
+    ``small_fragment_sigma`` (mm, deg), the better by the level's first similarity kept: its pose is
+    the least determined, its search the slowest to converge, the coarser levels leave its rotation
+    the furthest off (up to 5 deg), and its samples are the fewest. ``chunk``: candidates whose DRRs are held in memory
     at once."""
     levels: tuple = (Level(8, 3.0, 40, 4.0, 4.0, 20), Level(4, 2.0, 20, 1.0, 1.0, 20), Level(2, 1.0, 12, 0.5, 0.5, 20))
     geometry_sigma_mm: float = 8.0
@@ -170,6 +172,7 @@ class RegistrationSettings:
     image_blur_mm: float = 0.4
     small_fragment_ml: float = 50.0
     small_fragment_generations: int = 60
+    small_fragment_sigma: tuple = (1.0, 2.0)
     chunk: int = 25
     seed: int = 0
 
@@ -1014,13 +1017,15 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
                                                      max(level.sample_mm, 2.0))) if settings.overlap_weight else None
                     # a search per similarity of the level; the first one's objective picks among them
                     searches = settings.searches_at(number)
+                    runs = [(measure, level.sigma_mm, level.sigma_deg, seed + index) for measure in searches]
                     search = level
                     if number == len(settings.levels) - 1 and bodies[index].volume_ml < settings.small_fragment_ml:
                         search = replace(level, max_generations=max(level.max_generations,
                                                                     settings.small_fragment_generations))
-                    solved = [solve_rigid(fixed, [bodies[index]], poses[index][None], search, settings,
-                                          level.sigma_mm, level.sigma_deg, seed + index, bound, obstacles, measure)
-                              for measure in searches]
+                        runs.append((searches[0], *settings.small_fragment_sigma, seed + index + 500))
+                    solved = [solve_rigid(fixed, [bodies[index]], poses[index][None], search, settings, sigma_mm,
+                                          sigma_deg, run_seed, bound, obstacles, measure)
+                              for measure, sigma_mm, sigma_deg, run_seed in runs]
                     found = np.stack([pose for pose, _, _ in solved])
                     projections = [view.projection() for view in fixed]
                     values = _score(fixed, [bodies[index]], found, projections, settings.chunk,

@@ -351,6 +351,27 @@ def test_body_searches_keep_the_best_by_the_first_similarity(scene):
     assert np.allclose(both_pose, gc_pose) or np.allclose(both_pose, go_pose)
 
 
+def test_small_fragments_are_searched_again_with_a_wider_step(scene, monkeypatch):
+    images = [sitk.GetArrayFromImage(sitk.ReadImage(path)) for path, _ in scene["views"]]
+    views = list(zip(images, [CArmGeometry.load(path) for _, path in scene["views"]]))
+    settings = replace(FAST, body_searches=(("gc",),), small_fragment_sigma=(1.5, 3.0))
+    runs, search = [], reg.solve_rigid
+
+    def spied(views, bodies, initial, level, settings, sigma_mm, sigma_deg, *rest):
+        solved = search(views, bodies, initial, level, settings, sigma_mm, sigma_deg, *rest)
+        if bodies[0].label == 21 and level.sample_mm == settings.levels[-1].sample_mm:  # the last level
+            runs.append(((sigma_mm, sigma_deg), level.max_generations, solved))
+        return solved
+    monkeypatch.setattr(reg, "solve_rigid", spied)
+    reg.register(scene["labels"], views, [1, 11], settings=replace(settings, small_fragment_ml=0.0))
+    assert [(sigma, generations) for sigma, generations, _ in runs] == [((1.0, 1.0), 25)]  # not small: one search
+    runs.clear()
+    result = reg.register(scene["labels"], views, [1, 11], settings=replace(settings, small_fragment_ml=1e6))
+    assert [(sigma, generations) for sigma, generations, _ in runs] == [((1.0, 1.0), 60), ((1.5, 3.0), 60)]
+    best = max((solved for _, _, solved in runs), key=lambda solved: solved[1])
+    np.testing.assert_allclose(result.poses[21], best[0][0])  # the better of the two by GC is kept
+
+
 def test_penalties_grow_with_the_motion_beyond_the_bound(phantom):
     ct, labels = phantom
     body = reg.sample_body(labels, [1], 3.0, ct)
