@@ -149,8 +149,8 @@ class RegistrationSettings:
     ``small_fragment_generations`` generations, and once more with the wider step
     ``small_fragment_sigma`` (mm, deg), the better by the level's first similarity kept: its pose is
     the least determined, its search the slowest to converge, the coarser levels leave its rotation
-    the furthest off (up to 5 deg), and its samples are the fewest. ``chunk``: candidates whose DRRs are held in memory
-    at once."""
+    the furthest off (up to 5 deg), and its samples are the fewest. ``chunk``: candidates whose DRRs
+    are held in memory at once."""
     levels: tuple = (Level(8, 3.0, 40, 4.0, 4.0, 20), Level(4, 2.0, 20, 1.0, 1.0, 20), Level(2, 1.0, 12, 0.5, 0.5, 20))
     geometry_sigma_mm: float = 8.0
     geometry_sigma_deg: float = 2.0

@@ -90,6 +90,68 @@ def run_case(folder: Path, settings: RegistrationSettings, names=("ap", "inlet")
 
 
 NOTES = """
+## Session 16: the DRRs given the image's own blur; small fragments searched again with a wider step
+
+Same machine (AMD EPYC, Zen 3, 2 cores). Two changes, both to accuracy; the table above is the bench re-run.
+
+**The similarity peaked off the truth.** A dev harness searched each fragment's last-level objective from
+its *true* pose, with the geometry known (the views prepared as the registration prepares them, the other
+bodies where it had put them). The 22 fragments under 50 mL of 16 cases came to rest 0.34 mm / 0.70 deg
+from the truth, as far as the bench's own errors: the search was not what limited them, the objective was.
+Along the line from the truth to the pose found, GC rose smoothly up to the pose found (a bias, not noise).
+The same harness, by variant (22 fragments < 50 mL; mean mm / deg, median deg):
+
+| variant (searched from the truth, geometry known) | mm | deg | median deg |
+|---|---|---|---|
+| session 15's objective | 0.34 | 0.70 | 0.73 |
+| the still bodies' DRR not subtracted | 0.53 | 1.15 | 0.80 |
+| high-pass 20 mm / none | 0.34 / 0.38 | 0.70 / 0.74 | 0.71 / 0.70 |
+| mask: every pixel / the strongest 20% | 0.36 / 0.41 | 0.70 / 0.72 | 0.69 / 0.67 |
+| mask margin 5 mm | 0.31 | 0.69 | 0.66 |
+| cubic voxel blocks / no partial-volume rim | 0.37 / 0.33 | 0.67 / 0.73 | 0.61 / 0.61 |
+| both images smoothed 0.7x / 1.5x / 2x | 0.90 / 0.38 / 0.37 | 3.16 / 0.57 / 0.73 | 2.69 / 0.35 / 0.54 |
+| the DRR's gradients only, blurred by 0.2 / 0.3 / **0.4** / 0.5 / 0.7 / 1.0 mm more | 0.28 / 0.28 / **0.28** / 0.35 / 0.39 / 0.39 | 0.59 / 0.56 / **0.52** / 0.55 / 0.55 / 0.62 | 0.45 / 0.37 / **0.36** / 0.38 / 0.34 / 0.51 |
+| with 0.4 mm: GO / GO+GC instead of GC | 0.48 / 0.31 | 0.86 / 0.66 | 0.58 / 0.35 |
+
+The X-ray image is blurred by what a DRR of point samples leaves out: in these cases the two linear
+interpolations that moved the fragments and cast the rays, on a real C-arm the focal spot and the detector.
+The DRRs' gradients are now smoothed by `image_blur_mm` = 0.4 mm (at the bodies) on top of the sigma both
+images share (`--image-blur` on the command line). Fragments of 50 mL and more, in the same harness (20
+fragments): 0.18 / 0.14 -> 0.135 / 0.094 mm / deg. On the 40 cases (nominal geometry): 0.57 / 0.52 ->
+0.56 / 0.44 mm / deg (median rotation 0.34 -> 0.25), fragments >= 50 mL 0.32 -> 0.22 deg, < 50 mL
+0.84 -> 0.80, geometry 0.34 -> 0.31 mm, success 99%. With 0.6 mm: 0.63 / 0.44, not used.
+
+**Small fragments: a second search with a wider step.** Traced level by level, the coarse levels can leave
+a small fragment's rotation several degrees off (case_037 fragment 23, 15 mL: 4.2 deg after the 8x level,
+4.6 after 4x), and the last level's 0.5 deg step did not climb out of it although the truth scored higher
+(GC 0.772 against 0.764). At the last level a fragment under 50 mL is now searched once more with a step
+of 1 mm / 2 deg (`small_fragment_sigma`), the better by GC kept. 40 cases: 0.56 / 0.44 -> 0.54 / 0.41 mm /
+deg, < 50 mL 0.80 -> 0.71 deg (case_037 fragment 23: 4.9 -> 2.6 deg; case_011 fragment 13: 1.8 -> 0.8). A
+step of 1 mm / 4 deg gave the same (0.54 / 0.40).
+
+**Measured and not kept:**
+- The coarser level's candidates (its start and each search's result, or its translation with the
+  rotation it started with) judged by the finer level's objective before that level's search: case_008's
+  15 mL fragment unchanged (the 4x objective too prefers the pose 9 deg off), case_020's as bad.
+- The geometry step's second 4x search with a wider step (3 mm / 2 deg): geometry 0.309 -> 0.311 mm mean;
+  case_005's inlet view 3.0 -> 1.7 mm, others worse.
+
+**What is left.** Rotation 0.41 deg against the 0.3 goal. The six worst fragments (all under 50 mL:
+5.05, 2.6, 2.3, 1.9, 1.2, 0.9 deg) carry a third of the summed rotation error:
+- case_008 fragment 22 (15 mL, 5.05 deg, the one failure): a thin piece of the iliac crest at the body's
+  outline. Its objective's own optimum is 1.6 deg from the truth even with the geometry known. It ends with
+  a higher GO than it started with, so it is flagged reliable: the reliability check does not catch it.
+- case_005: the inlet view's geometry ends 3.0 mm off. Its 4x search stays in a basin where the truth
+  scores higher (GO 0.579 against 0.553), and all three fragments are 3 mm off.
+- case_020 fragment 22, case_035 fragment 23 (2.3, 1.9 deg): their objectives' optima are 0.8 deg from the
+  truth with the geometry known; the rest is the search.
+
+**Time.** The table's run: 8.47 s wall per registration (15.7 CPU s). The machine's speed drifted during
+the session (the same code took 6.9 to 9.2 s per case in different runs), so the cost of the two changes was
+measured interleaved: the session's start (ec129a6) and its end run batch by batch (5 cases each, in fresh
+processes, alternating which goes first; the 40 cases): **8.23 -> 8.78 s wall (15.1 -> 16.3 CPU s)**, +7%:
+the DRR's wider Gaussian taps and the small fragments' second search. Still within the 10 s goal.
+
 ## Session 15: a third faster on this machine; longer blocks along the rays; more generations for small fragments
 
 Same machine as session 14 (AMD EPYC, Zen 3, 2 cores). All 40 cases are now simulated on it (13-39 this
@@ -641,7 +703,9 @@ def table(results: list[dict], names, settings: RegistrationSettings, started: s
              f"{tuple(vars(settings.refine_geometry).values()) if settings.refine_geometry else 'off'}, voxel blocks "
              f"at least {settings.depth_block} voxels long along the views' common depth axis, fragments under "
              f"{settings.small_fragment_ml:g} mL searched for up to {settings.small_fragment_generations} generations "
-             "at the last level.", "",
+             f"at the last level and once more with a step of {settings.small_fragment_sigma[0]:g} mm / "
+             f"{settings.small_fragment_sigma[1]:g} deg, the DRRs' gradients smoothed by the image's own blur of "
+             f"{settings.image_blur_mm:g} mm.", "",
              "Errors of the dislocated fragments (mean +- SD over fragments):", "",
              "| category | fragments | translation mm | rotation deg | median mm / deg | success (<5 mm, <5 deg) "
              "| flagged reliable |", "|---|---|---|---|---|---|---|"]
