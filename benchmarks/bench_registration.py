@@ -135,6 +135,8 @@ step of 1 mm / 4 deg gave the same (0.54 / 0.40).
   15 mL fragment unchanged (the 4x objective too prefers the pose 9 deg off), case_020's as bad.
 - The geometry step's second 4x search with a wider step (3 mm / 2 deg): geometry 0.309 -> 0.311 mm mean;
   case_005's inlet view 3.0 -> 1.7 mm, others worse.
+- Small fragments' second, wider search at the 4x level as well (2 mm / 4 deg): 0.406 -> 0.400 deg, not
+  worth another search.
 
 **What is left.** Rotation 0.41 deg against the 0.3 goal. The six worst fragments (all under 50 mL:
 5.05, 2.6, 2.3, 1.9, 1.2, 0.9 deg) carry a third of the summed rotation error:
