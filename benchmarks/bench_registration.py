@@ -149,7 +149,7 @@ step of 1 mm / 4 deg gave the same (0.54 / 0.40).
   truth with the geometry known; the rest is the search.
 
 **Time.** The table's run: 8.47 s wall per registration (15.7 CPU s). The machine's speed drifted during
-the session (the same code took 6.9 to 9.2 s per case in different runs), so the cost of the two changes was
+the session (runs of nearly the same code averaged 6.9 to 9.2 s per case), so the cost of the two changes was
 measured interleaved: the session's start (ec129a6) and its end run batch by batch (5 cases each, in fresh
 processes, alternating which goes first; the 40 cases): **8.23 -> 8.78 s wall (15.1 -> 16.3 CPU s)**, +7%:
 the DRR's wider Gaussian taps and the small fragments' second search. Still within the 10 s goal.
