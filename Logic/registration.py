@@ -574,7 +574,7 @@ def prepare_view(binned: np.ndarray, geometry: CArmGeometry, level: Level, setti
     c0, c1 = max(cols_any[0] - pad, 0), min(cols_any[-1] + pad + 1, coarse.shape[1])
     # filter a window around the ROI wide enough for both filters' taps: the ROI's values are the whole image's
     scale_px = settings.highpass_mm * magnification(coarse, center) / coarse.pixel_size
-    reach = _radius(sigma_drr) + (_radius(scale_px) if settings.highpass_mm else 0)
+    reach = _radius(sigma) + (_radius(scale_px) if settings.highpass_mm else 0)
     w_r0, w_c0 = max(r0 - reach, 0), max(c0 - reach, 0)
     window = binned[w_r0:min(r1 + reach, coarse.shape[0]), w_c0:min(c1 + reach, coarse.shape[1])]
     if settings.highpass_mm:  # soft tissue's smooth ramps (the body outline) are no bone edges
