@@ -65,7 +65,11 @@ by least squares (:func:`_intensity_scale`), is subtracted from g_F (the DRR is 
 GO thus compares a fragment's edges with the edges nothing else explains. Without these two steps a
 small fragment (15-75 ml) scored higher lying along the body outline or along the still bones' edges
 than at its true pose (case_008 of the benchmark: GO 0.27 there against 0.15 at the truth), and the
-search left a nearly correct start for poses 10-20 mm away.
+search left a nearly correct start for poses 10-20 mm away. With a CT the background also holds the
+soft tissue's DRR (``tissue_background``: :meth:`Sampler.tissue`, :class:`TissueDRR`): the CT less
+the bodies, where a moving fragment's old place has filled with the tissue around it. Fat against
+muscle makes edges the high-pass keeps; searched from the truth with the geometry known, fragments
+under 50 mL came to rest 0.52 deg away without it, 0.37 with it (benchmark notes, session 17).
 
 Run time: splatting and the GO sum are compiled loops (numba) over the population's candidates, shared
 out among the cores (``NUMBA_NUM_THREADS``; the study's workers set it to their share of the cores). A
@@ -98,7 +102,7 @@ from fracture_reduction.logic.geometry import (anatomical_terms, apply_transform
                                                 rigid_matrix, transform_error)
 from fracture_reduction.logic.optimise import cma_minimise
 from fracture_reduction.logic.planning import check_label_map
-from fracture_reduction.logic.projection import CArmGeometry, bin_pixels, hu_to_attenuation
+from fracture_reduction.logic.projection import CArmGeometry, bin_pixels, hu_to_attenuation, line_integrals
 from fracture_reduction.logic.simulation.anatomy import SACRUM, bone_of_fragment, centroids
 from fracture_reduction.logic.timing import StageTimer
 
@@ -149,8 +153,11 @@ class RegistrationSettings:
     ``small_fragment_generations`` generations, and once more with the wider step
     ``small_fragment_sigma`` (mm, deg), the better by the level's first similarity kept: its pose is
     the least determined, its search the slowest to converge, the coarser levels leave its rotation
-    the furthest off (up to 5 deg), and its samples are the fewest. ``chunk``: candidates whose DRRs
-    are held in memory at once."""
+    the furthest off (up to 5 deg), and its samples are the fewest. ``tissue_background`` (with a
+    CT): the background a body is seen against holds, beside the other bodies, the soft tissue's DRR
+    (module doc), ray cast on the detector binned by ``tissue_downsample`` once the geometry is
+    close, before step 1's last level, and used from there on. ``chunk``: candidates whose DRRs are
+    held in memory at once."""
     levels: tuple = (Level(8, 3.0, 40, 4.0, 4.0, 20), Level(4, 2.0, 20, 1.0, 1.0, 20), Level(2, 1.0, 12, 0.5, 0.5, 20))
     geometry_sigma_mm: float = 8.0
     geometry_sigma_deg: float = 2.0
@@ -173,6 +180,8 @@ class RegistrationSettings:
     small_fragment_ml: float = 50.0
     small_fragment_generations: int = 60
     small_fragment_sigma: tuple = (1.0, 2.0)
+    tissue_background: bool = True
+    tissue_downsample: int = 4
     chunk: int = 25
     seed: int = 0
 
@@ -305,15 +314,66 @@ class Sampler:
         values = tuple(sorted(values))
         key = (values, float(spacing_mm), label, weighted, rim)
         if key not in self.cache:
-            if (values, weighted, rim) not in self.voxels:
-                boxes = [self.boxes[v] for v in values if v in self.boxes]
-                within = tuple(slice(min(b[a].start for b in boxes), max(b[a].stop for b in boxes))
-                               for a in range(3)) if boxes else None
-                self.voxels[values, weighted, rim] = body_voxels(self.labels, values, self.ct if weighted else None,
-                                                                 within, rim)
-            self.cache[key] = block_samples(self.labels, *self.voxels[values, weighted, rim], spacing_mm,
+            self.cache[key] = block_samples(self.labels, *self.voxels_of(values, weighted, rim), spacing_mm,
                                             label if label is not None else min(values), self.depth)
         return self.cache[key]
+
+    def voxels_of(self, values, weighted: bool = True, rim: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`body_voxels` of the union of label ``values`` (found once): (k, j, i) indices, densities."""
+        values = tuple(sorted(values))
+        if (values, weighted, rim) not in self.voxels:
+            boxes = [self.boxes[v] for v in values if v in self.boxes]
+            within = tuple(slice(min(b[a].start for b in boxes), max(b[a].stop for b in boxes))
+                           for a in range(3)) if boxes else None
+            self.voxels[values, weighted, rim] = body_voxels(self.labels, values, self.ct if weighted else None,
+                                                             within, rim)
+        return self.voxels[values, weighted, rim]
+
+    def tissue(self, still, moving=(), fill_mm: float = 5.0) -> sitk.Image:
+        """The CT's attenuation (per mm) that the bodies' samples leave out: the soft tissue.
+        ``still`` and ``moving``: the bodies (lists of labels, each sampled as one body). A body's
+        samples take their contrast above water from the CT, so the CT less the bodies' densities
+        leaves water where a body is and the soft tissue elsewhere. A moving body's place will have
+        filled with the soft tissue around it, so there the water becomes that tissue (a Gaussian-
+        weighted mean of radius ``fill_mm``): the place it left has no edges of its own. The tissue's
+        DRR (:class:`TissueDRR`) plus the bodies' models the whole image."""
+        if self.ct is None:
+            raise ValueError("Sampler.tissue: needs a CT")
+        water = float(hu_to_attenuation(0.0))
+        attenuation = sitk.GetArrayFromImage(sitk.Cast(self.ct, sitk.sitkFloat32))
+        attenuation *= water / 1000.0  # hu_to_attenuation, in place: the CT is the largest array here
+        attenuation += water
+        np.maximum(attenuation, 0.0, out=attenuation)
+        bodies = [self.voxels_of(values) for values in list(still) + list(moving)]
+        for index, density in bodies:
+            attenuation[index[:, 0], index[:, 1], index[:, 2]] -= density.astype(np.float32)
+        if moving:
+            vacated = np.concatenate([index for index, _ in bodies[len(still):]])
+            self._fill(attenuation, vacated, [index for index, _ in bodies], fill_mm, water)
+        volume = sitk.GetImageFromArray(attenuation)
+        volume.CopyInformation(self.ct)
+        return volume
+
+    def _fill(self, attenuation: np.ndarray, vacated: np.ndarray, occupied: list, fill_mm: float, water: float):
+        """Put the soft tissue around them into the ``vacated`` voxels (N, 3) of ``attenuation`` (in
+        place): a Gaussian-weighted mean over the voxels of no body (``occupied``: index arrays), no
+        bone and no air, computed on every second voxel (it is smooth) and interpolated linearly."""
+        sigma = fill_mm / np.array(self.ct.GetSpacing()[::-1])  # voxels, (k, j, i)
+        pad = np.ceil(3 * sigma).astype(int) + 2
+        low = np.maximum(vacated.min(axis=0) - pad, 0)
+        high = np.minimum(vacated.max(axis=0) + pad + 1, attenuation.shape)
+        box = tuple(slice(a, b, 2) for a, b in zip(low, high))
+        values = attenuation[box].astype(np.float64)
+        source = (values > float(hu_to_attenuation(-500.0))) & (values < float(hu_to_attenuation(150.0)))
+        for index in occupied:  # the bodies' voxels on the coarse grid are no source
+            local = index - low
+            on_grid = np.all((local >= 0) & (local % 2 == 0) & (local < high - low), axis=1)
+            source[tuple((local[on_grid] // 2).T)] = False
+        weight = ndimage.gaussian_filter(source.astype(np.float64), sigma / 2)
+        around = ndimage.gaussian_filter(np.where(source, values, 0.0), sigma / 2) / np.maximum(weight, 1e-6)
+        around[weight <= 1e-6] = water
+        at = ndimage.map_coordinates(around, ((vacated - low) / 2.0).T, order=1, mode="nearest")
+        attenuation[tuple(vacated.T)] += (at - water).astype(np.float32)
 
 
 @dataclass(frozen=True)
@@ -538,22 +598,24 @@ def _in_window(image: np.ndarray, pad: int, operation) -> np.ndarray:
 
 
 def prepare_view(binned: np.ndarray, geometry: CArmGeometry, level: Level, settings: RegistrationSettings,
-                 moving: list[Body], poses: np.ndarray, still: list[Body] = (), hidden: list[Body] = ()
-                 ) -> FixedView | None:
+                 moving: list[Body], poses: np.ndarray, still: list[Body] = (), hidden: list[Body] = (),
+                 tissue: np.ndarray | None = None) -> FixedView | None:
     """Prepare one view for GO at one level (None if the ``moving`` bodies project outside this
     detector). ``binned``: the fluoroscopy image binned by ``level.downsample`` (:func:`bin_pixels`,
     made once per level by :func:`image_pyramid`); ``geometry``: its full-resolution C-arm geometry.
     ``moving`` bodies start at ``poses`` (B, 4, 4) and are optimised; ``still`` bodies stay where they
     are (identity) and form the DRR background; ``hidden`` bodies are somewhere unknown near their CT
-    pose, so the pixels around them are left out of the mask.
+    pose, so the pixels around them are left out of the mask; ``tissue``: the DRR of what no body
+    models (:meth:`TissueDRR.at` this level), part of the background.
 
     The mask (GO's denominator) holds the pixels within ``margin_mm`` of the moving bodies' footprint,
     away from the hidden ones, whose fixed gradient magnitude is above the ``fixed_percentile``
     percentile of that region: edges the moving bodies can explain, not the skin line or other bones."""
     coarse = geometry.downsampled(level.downsample)
-    if binned.shape != coarse.shape:
-        raise ValueError(f"prepare_view: image {binned.shape} is not the {level.downsample}x-binned detector "
-                         f"{coarse.shape}")
+    for name, image in (("image", binned), ("tissue DRR", tissue)):
+        if image is not None and image.shape != coarse.shape:
+            raise ValueError(f"prepare_view: {name} {image.shape} is not the {level.downsample}x-binned detector "
+                             f"{coarse.shape}")
     center = np.average([apply_transform(p, b.centroid)[0] for b, p in zip(moving, poses)], axis=0,
                         weights=[b.weights.sum() for b in moving])
     # the samples' true spacing: voxel blocks are whole voxels, so it can differ from level.sample_mm
@@ -576,26 +638,40 @@ def prepare_view(binned: np.ndarray, geometry: CArmGeometry, level: Level, setti
     scale_px = settings.highpass_mm * magnification(coarse, center) / coarse.pixel_size
     reach = _radius(sigma) + (_radius(scale_px) if settings.highpass_mm else 0)
     w_r0, w_c0 = max(r0 - reach, 0), max(c0 - reach, 0)
-    window = binned[w_r0:min(r1 + reach, coarse.shape[0]), w_c0:min(c1 + reach, coarse.shape[1])]
-    if settings.highpass_mm:  # soft tissue's smooth ramps (the body outline) are no bone edges
-        window = window - ndimage.gaussian_filter(window, scale_px, truncate=3.0)
-    gx, gy = _gradients(window, sigma)
+    window = (slice(w_r0, min(r1 + reach, coarse.shape[0])), slice(w_c0, min(c1 + reach, coarse.shape[1])))
     roi = (slice(r0 - w_r0, r1 - w_r0), slice(c0 - w_c0, c1 - w_c0))
-    gx, gy, region = gx[roi], gy[roi], region[r0:r1, c0:c1]
+
+    def edges(image):  # soft tissue's smooth ramps (the body outline) are no bone edges
+        if settings.highpass_mm:
+            image = image - ndimage.gaussian_filter(image, scale_px, truncate=3.0)
+        gx, gy = _gradients(image, sigma)
+        return gx[roi], gy[roi]
+
+    gx, gy = edges(binned[window])
+    region = region[r0:r1, c0:c1]
     view = FixedView(coarse, (c0, r0), (r1 - r0, c1 - c0), sigma_drr, gx, gy, region)
+    moving_drr = splat_drrs(moving, poses[None], view.projection(), view.shape, coarse.pixel_size)[0]
+    gxm, gym = _gradients(moving_drr, sigma_drr)
+    view.moving_threshold = settings.moving_fraction * float(np.hypot(gxm, gym).max())
+    background = []  # gradients of the DRRs of what the optimised bodies are not, in the image's units
     if still:
-        background = splat_drrs(list(still), np.tile(np.eye(4), (1, len(still), 1, 1)), view.projection(),
-                                view.shape, coarse.pixel_size)[0]
-        bx, by = _gradients(background, sigma_drr)
-        view.background_scale = _intensity_scale(gx, gy, bx, by, region)
+        drr = splat_drrs(list(still), np.tile(np.eye(4), (1, len(still), 1, 1)), view.projection(),
+                         view.shape, coarse.pixel_size)[0]
+        background.append(_gradients(drr, sigma_drr))
+    if tissue is not None:  # ray cast like the image, so smoothed like it
+        background.append(edges(tissue[window]))
+    if background:
+        bx, by = sum(b[0] for b in background), sum(b[1] for b in background)
+        # the DRR's units in the image's, fitted on bone edges where they are known: the still bodies';
+        # else the optimised ones' where they start (the soft tissue's alone include bone outlines,
+        # water against tissue, whose sign is opposite to the bone's edge in the image)
+        fit = (bx, by) if still else (bx + gxm, by + gym)
+        view.background_scale = _intensity_scale(gx, gy, *fit, region)
         gx, gy = gx - view.background_scale * bx, gy - view.background_scale * by
     magnitude = np.hypot(gx, gy)
     view.mask = region & (magnitude > np.percentile(magnitude[region], settings.fixed_percentile))
     view.gx, view.gy = gx / np.maximum(magnitude, 1e-12), gy / np.maximum(magnitude, 1e-12)
     view.magnitude = magnitude
-    drr = splat_drrs(moving, poses[None], view.projection(), view.shape, coarse.pixel_size)[0]
-    gxm, gym = _gradients(drr, sigma_drr)
-    view.moving_threshold = settings.moving_fraction * float(np.hypot(gxm, gym).max())
     return view
 
 
@@ -903,37 +979,89 @@ def image_pyramid(image: np.ndarray, settings: RegistrationSettings) -> dict[int
     return {level.downsample: bin_pixels(image, level.downsample) for level in levels}
 
 
-def _reference_views(sample: Sampler, pyramids, geometries, level: Level, settings, reference, moving) -> tuple:
+@dataclass
+class TissueDRR:
+    """The soft tissue's DRR (:meth:`Sampler.tissue`) for one view: ray cast once on ``geometry`` (a
+    binned detector), then seen from the geometries near it by :meth:`at`."""
+    image: np.ndarray
+    geometry: CArmGeometry
+    center: np.ndarray  # LPS: the plane through it, normal to the central ray, carries the image to other geometries
+    _seen: dict = field(default_factory=dict, repr=False)
+
+    @classmethod
+    def cast(cls, volume: sitk.Image, geometry: CArmGeometry, factor: int, center) -> TissueDRR:
+        """Cast ``volume`` at ``geometry`` binned by ``factor`` (planes 2 mm apart: soft tissue has no
+        finer detail in depth)."""
+        binned = geometry.downsampled(factor)
+        return cls(line_integrals(volume, binned, step_mm=2.0).astype(np.float64), binned, np.asarray(center, float))
+
+    def at(self, geometry: CArmGeometry, downsample: int) -> np.ndarray:
+        """The DRR on ``geometry.downsampled(downsample)``'s pixels: each takes the value (linear
+        interpolation) where its ray crosses the plane through ``center`` projects in the cast. At the
+        cast's own geometry that resamples its pixels (binning them at coarser levels); for a C-arm
+        moved a little (the geometry step's last corrections) the error is the parallax of depth:
+        a point 100 mm off the plane shifts by 100 mm x the angle the C-arm turned (0.2 deg: 0.35 mm)."""
+        key = (geometry.projection_matrix.tobytes(), downsample)
+        if key not in self._seen:
+            target = geometry.downsampled(downsample)
+            rays = target.pixel_positions() - target.source
+            normal = target.view_direction
+            depth = ((self.center - target.source) @ normal) / (rays @ normal)
+            pixels = self.geometry.project((target.source + depth[..., None] * rays).reshape(-1, 3))
+            self._seen[key] = ndimage.map_coordinates(self.image, [pixels[:, 1], pixels[:, 0]], order=1,
+                                                      mode="nearest").reshape(target.shape)
+        return self._seen[key]
+
+
+def _reference_views(sample: Sampler, pyramids, geometries, level: Level, settings, reference, moving,
+                     tissues=None) -> tuple:
     """The reference bodies sampled for ``level``, and every view (``pyramids``: :func:`image_pyramid`)
     prepared for them at ``geometries`` (the pixels around the moving fragments, where the CT has them,
-    left out of the masks)."""
+    left out of the masks; ``tissues``: each view's :class:`TissueDRR` as background, or None)."""
     body = [sample(reference, level.sample_mm)]
     hidden = [sample(moving, max(level.sample_mm, 3.0), weighted=False)] if moving else []
     return body, [_require(prepare_view(pyramid[level.downsample], geometries[k], level, settings, body,
-                                        np.eye(4)[None], hidden=hidden), k, reference)
+                                        np.eye(4)[None], hidden=hidden,
+                                        tissue=tissues[k].at(geometries[k], level.downsample) if tissues else None),
+                           k, reference)
                   for k, pyramid in enumerate(pyramids)]
 
 
 def solve_geometries(sample: Sampler, pyramids, nominal: list[CArmGeometry], reference: list[int],
-                     moving: list[int], settings, timer: StageTimer, scores: dict) -> list[CArmGeometry]:
+                     moving: list[int], settings, timer: StageTimer, scores: dict,
+                     tissue: sitk.Image | None = None) -> tuple[list[CArmGeometry], list[TissueDRR] | None]:
     """Step 1 (Eq. 9a): each view's geometry from the reference bodies at their CT poses: a rigid
     C-arm motion per level (the bodies' best rigid motion, inverted), then optionally the 9-DoF
     refinement at the last level, kept only if it raises GO. With ``settings.known_geometry`` the
     given geometries stay, and the reference bodies' GO at them is recorded for the reliability check.
-    ``pyramids``: each view's :func:`image_pyramid`; ``nominal``: its starting geometry."""
+    ``pyramids``: each view's :func:`image_pyramid`; ``nominal``: its starting geometry. ``tissue``:
+    the soft tissue (:meth:`Sampler.tissue`), cast for each view (:class:`TissueDRR`) once the geometry
+    is close, before the last level, and part of the background from then on. Returns the geometries
+    and the views' :class:`TissueDRR` (None without ``tissue``)."""
     geometries = list(nominal)
     identity = np.eye(4)[None]
+    tissues = None
+
+    def cast():
+        with timer.stage("soft tissue DRRs"):
+            center = sample(reference, settings.levels[-1].sample_mm).centroid
+            return [TissueDRR.cast(tissue, g, settings.tissue_downsample, center) for g in geometries]
     if settings.known_geometry:
         level = settings.levels[-1]
+        tissues = cast() if tissue is not None else None
         with timer.stage("geometry, known: scored"):
-            body, fixed_views = _reference_views(sample, pyramids, geometries, level, settings, reference, moving)
+            body, fixed_views = _reference_views(sample, pyramids, geometries, level, settings, reference, moving,
+                                                 tissues)
             for k, fixed in enumerate(fixed_views):
                 score = float(_score([fixed], body, identity[None], [fixed.projection()], settings.chunk)[0])
                 scores[f"geometry_{k}_{level.downsample}x"] = (score, score)
-        return geometries
+        return geometries, tissues
     for number, level in enumerate(settings.levels):
+        if tissue is not None and number == len(settings.levels) - 1:
+            tissues = cast()
         with timer.stage(f"geometry, {level.downsample}x"):
-            body, fixed_views = _reference_views(sample, pyramids, geometries, level, settings, reference, moving)
+            body, fixed_views = _reference_views(sample, pyramids, geometries, level, settings, reference, moving,
+                                                 tissues)
             sigma = (settings.geometry_sigma_mm, settings.geometry_sigma_deg) if number == 0 else \
                 (level.sigma_mm, level.sigma_deg)
             starts = settings.geometry_starts[number] if number < len(settings.geometry_starts) else 1
@@ -948,13 +1076,14 @@ def solve_geometries(sample: Sampler, pyramids, nominal: list[CArmGeometry], ref
     if settings.refine_geometry is not None:
         level = settings.refine_geometry
         with timer.stage("geometry, 9-DoF refinement"):
-            body, fixed_views = _reference_views(sample, pyramids, geometries, level, settings, reference, moving)
+            body, fixed_views = _reference_views(sample, pyramids, geometries, level, settings, reference, moving,
+                                                 tissues)
             for k, fixed in enumerate(fixed_views):
                 refined, after, before = solve_geometry_9dof(fixed, body, level, settings, settings.seed + 100 + k)
                 scores[f"geometry_{k}_9dof"] = (before, after)
                 if after > before:
                     geometries[k] = _full_resolution(refined, level.downsample)
-    return geometries
+    return geometries, tissues
 
 
 def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], reference_labels,
@@ -977,8 +1106,12 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
     timer = StageTimer()
     result = RegistrationResult([], {v: np.eye(4) for v in present}, {v: True for v in present})
     pyramids = [image_pyramid(image, settings) for image, _ in views]
-    geometries = solve_geometries(sample, pyramids, [g for _, g in views], reference, moving, settings, timer,
-                                  result.scores)
+    tissue = None
+    if settings.tissue_background and sample.ct is not None:
+        with timer.stage("soft tissue"):
+            tissue = sample.tissue([reference], [[v] for v in moving])
+    geometries, tissues = solve_geometries(sample, pyramids, [g for _, g in views], reference, moving, settings,
+                                           timer, result.scores, tissue)
     result.geometries = geometries
     final = [after for key, (_, after) in result.scores.items()
              if key.endswith(f"_{settings.levels[-1].downsample}x") and key.startswith("geometry")]
@@ -988,6 +1121,9 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
     if moving:
         poses = np.stack([result.poses[v] for v in moving])
         bound = (settings.max_translation_mm, settings.max_rotation_deg)
+
+        def soft_tissue(k: int, level: Level):  # view k's soft tissue DRR at this level, if any
+            return tissues[k].at(geometries[k], level.downsample) if tissues else None
         for number, level in enumerate(settings.levels):
             bodies = [sample([v], level.sample_mm, v) for v in moving]
             still = [sample(reference, level.sample_mm)]
@@ -995,7 +1131,8 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
             if number < settings.joint_levels:
                 with timer.stage(f"bodies jointly, {level.downsample}x"):
                     fixed = _seen([prepare_view(pyramid[level.downsample], geometries[k], level, settings, bodies,
-                                                poses, still) for k, pyramid in enumerate(pyramids)])
+                                                poses, still, tissue=soft_tissue(k, level))
+                                   for k, pyramid in enumerate(pyramids)])
                     if not fixed:
                         continue
                     poses, after, before = solve_rigid(fixed, bodies, poses, level, settings, level.sigma_mm,
@@ -1008,7 +1145,8 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
                     current = dict(zip(moving, poses))
                     others = _others(sample, reference, moving, current, moving[index], level.sample_mm)
                     fixed = _seen([prepare_view(pyramid[level.downsample], geometries[k], level, settings,
-                                                [bodies[index]], poses[index][None], others)
+                                                [bodies[index]], poses[index][None], others,
+                                                tissue=soft_tissue(k, level))
                                    for k, pyramid in enumerate(pyramids)])
                     if not fixed:  # outside every detector: left where it was, flagged below
                         continue

@@ -306,6 +306,83 @@ def test_drr_gradients_take_on_the_image_s_own_blur(phantom):
     assert scores[0.0] < scores[0.75] < scores[blur_mm] and scores[3.0] < scores[blur_mm], scores
 
 
+@pytest.fixture(scope="module")
+def tissue_phantom(phantom):
+    """The phantom's blocks in muscle (40 HU), with partial-volume blur and a bar of fat (-100 HU)
+    between them: soft tissue that projects as edges beside the bone."""
+    ct, labels = phantom
+    array = sitk.GetArrayFromImage(ct)
+    array[array == 0] = 40.0
+    array[8:52, 5:65, 45:49] = -100.0
+    array = ndimage.gaussian_filter(array, 0.7)
+    blurred = sitk.GetImageFromArray(array.astype(np.float32))
+    blurred.CopyInformation(ct)
+    return blurred, labels
+
+
+def test_soft_tissue_and_the_bodies_add_up_to_the_ct(tissue_phantom):
+    ct, labels = tissue_phantom
+    sampler = reg.Sampler(labels, ct)
+    attenuation = sitk.GetArrayFromImage(hu_to_attenuation(ct))
+    taken = sum(sampler.voxels_of([v])[1].sum() for v in (1, 2))  # contrast above water, rims included
+    assert taken > 0.5 * (attenuation[sitk.GetArrayViewFromImage(labels) > 0] - hu_to_attenuation(0.0)).sum()
+    volume = sampler.tissue([[1], [2]])
+    np.testing.assert_allclose(sitk.GetArrayViewFromImage(volume).sum() + taken, attenuation.sum(), rtol=1e-5)
+    volume = sitk.GetArrayFromImage(sampler.tissue([[1]], [[2]]))
+    np.testing.assert_allclose(volume[8:52, 5:65, 46:48], attenuation[8:52, 5:65, 46:48], rtol=1e-6)  # the fat bar stays
+    np.testing.assert_allclose(volume[25:35, 25:35, 25:35], hu_to_attenuation(0.0), rtol=1e-6)  # a still body: water
+    # the place a moving body left fills with the tissue around it: muscle, on the side away from the fat
+    np.testing.assert_allclose(volume[25:35, 30:45, 66:69], hu_to_attenuation(40.0), rtol=1e-2)  # water: -4%
+
+
+def test_soft_tissue_edges_are_background(tissue_phantom):
+    """The fat bar's edges lie beside a moving block's: seen against the still block alone, the fixed
+    image keeps them; with the soft tissue's DRR in the background they are explained away and the
+    block's DRR matches the image better (GC) at its true pose."""
+    ct, labels = tissue_phantom
+    geometry = nominal_view("ap", (0.0, 0.0, 0.0), shape=(128, 128), pixel_size_mm=1.8)
+    image = line_integrals(hu_to_attenuation(ct), geometry)
+    level = reg.Level(1, 1.5, 10, 1.0, 1.0, 10)
+    # no high-pass: the image's soft tissue is then all in its DRR
+    settings = reg.RegistrationSettings(levels=(level,), image_blur_mm=0.0, highpass_mm=0.0)
+    sampler = reg.Sampler(labels, ct)
+    moving, still = sampler([2], level.sample_mm, 2), sampler([1], level.sample_mm, 1)
+    tissue = reg.TissueDRR.cast(sampler.tissue([[1], [2]]), geometry, 1, moving.centroid).at(geometry, 1)
+    identity = np.eye(4)[None]
+
+    def gc(background):
+        view = reg.prepare_view(image, geometry, level, settings, [moving], identity, [still], tissue=background)
+        return reg._score([view], [moving], identity[None], [view.projection()], 1, "gc")[0], view
+    (without, plain), (with_tissue, view) = gc(None), gc(tissue)
+    assert with_tissue > without + 0.05, (without, with_tissue)
+    assert with_tissue > 0.8, with_tissue
+    # the image's edges away from both blocks' footprints are the bar's
+    blocks = reg._footprint([moving, still], np.stack([np.eye(4)] * 2), geometry)
+    away = ~reg._near(blocks, 3.0)[view.offset[1]:view.offset[1] + view.shape[0],
+                                   view.offset[0]:view.offset[0] + view.shape[1]]
+    before, after = plain.magnitude[away].sum(), view.magnitude[away].sum()
+    assert after < 0.3 * before, (before, after)
+
+
+def test_a_tissue_drr_is_seen_from_a_nearby_geometry(tissue_phantom):
+    """Cast once, the soft tissue's DRR is binned for coarser levels and carried to a C-arm moved by the
+    geometry step's last corrections (1 mm, 0.3 deg) with a small error next to the motion's own."""
+    ct, labels = tissue_phantom
+    sampler = reg.Sampler(labels, ct)
+    volume = sampler.tissue([[1]], [[2]])
+    geometry = nominal_view("ap", (0.0, 0.0, 0.0), shape=(128, 128), pixel_size_mm=1.8)
+    center = sampler([1, 2], 3.0).centroid
+    tissue = reg.TissueDRR.cast(volume, geometry, 1, center)
+    np.testing.assert_allclose(tissue.at(geometry, 1), tissue.image, atol=1e-5)
+    np.testing.assert_allclose(tissue.at(geometry, 2), bin_pixels(tissue.image, 2), atol=1e-5)
+    moved = geometry.moved(rigid_matrix([1.0, 0.0, -0.8, 0.0, np.radians(0.3), 0.0], center))
+    truth = line_integrals(volume, moved, step_mm=2.0)
+    inside = (slice(20, 108), slice(20, 108))  # away from the volume's outline
+    error = np.abs(tissue.at(moved, 1) - truth)[inside].mean()
+    unmoved = np.abs(tissue.image - truth)[inside].mean()
+    assert error < 0.25 * unmoved, (error, unmoved)
+
+
 def test_geometry_step_recovers_the_c_arm_placement(scene, registered):
     labels = scene["labels"]
     points = reg.sample_body(labels, [1, 11], 4.0).points.astype(float)

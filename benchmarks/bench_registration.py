@@ -707,7 +707,9 @@ def table(results: list[dict], names, settings: RegistrationSettings, started: s
              f"{settings.small_fragment_ml:g} mL searched for up to {settings.small_fragment_generations} generations "
              f"at the last level and once more with a step of {settings.small_fragment_sigma[0]:g} mm / "
              f"{settings.small_fragment_sigma[1]:g} deg, the DRRs' gradients smoothed by the image's own blur of "
-             f"{settings.image_blur_mm:g} mm.", "",
+             f"{settings.image_blur_mm:g} mm"
+             + (f", the soft tissue's DRR (cast at {settings.tissue_downsample}x) in the background"
+                if settings.tissue_background else "") + ".", "",
              "Errors of the dislocated fragments (mean +- SD over fragments):", "",
              "| category | fragments | translation mm | rotation deg | median mm / deg | success (<5 mm, <5 deg) "
              "| flagged reliable |", "|---|---|---|---|---|---|---|"]
