@@ -599,14 +599,16 @@ def _in_window(image: np.ndarray, pad: int, operation) -> np.ndarray:
 
 def prepare_view(binned: np.ndarray, geometry: CArmGeometry, level: Level, settings: RegistrationSettings,
                  moving: list[Body], poses: np.ndarray, still: list[Body] = (), hidden: list[Body] = (),
-                 tissue: np.ndarray | None = None) -> FixedView | None:
+                 tissue: np.ndarray | None = None, tissue_scale: float | None = None) -> FixedView | None:
     """Prepare one view for GO at one level (None if the ``moving`` bodies project outside this
     detector). ``binned``: the fluoroscopy image binned by ``level.downsample`` (:func:`bin_pixels`,
     made once per level by :func:`image_pyramid`); ``geometry``: its full-resolution C-arm geometry.
     ``moving`` bodies start at ``poses`` (B, 4, 4) and are optimised; ``still`` bodies stay where they
     are (identity) and form the DRR background; ``hidden`` bodies are somewhere unknown near their CT
     pose, so the pixels around them are left out of the mask; ``tissue``: the DRR of what no body
-    models (:meth:`TissueDRR.at` this level), part of the background.
+    models (:meth:`TissueDRR.at` this level), part of the background: with ``tissue_scale`` (its
+    units in the image's, :attr:`TissueDRR.scale`) taken out of the image before the filters, else
+    scaled like the other bodies' DRR (:attr:`FixedView.background_scale`).
 
     The mask (GO's denominator) holds the pixels within ``margin_mm`` of the moving bodies' footprint,
     away from the hidden ones, whose fixed gradient magnitude is above the ``fixed_percentile``
@@ -647,7 +649,8 @@ def prepare_view(binned: np.ndarray, geometry: CArmGeometry, level: Level, setti
         gx, gy = _gradients(image, sigma)
         return gx[roi], gy[roi]
 
-    gx, gy = edges(binned[window])
+    known_tissue = tissue is not None and tissue_scale is not None
+    gx, gy = edges(binned[window] - tissue_scale * tissue[window] if known_tissue else binned[window])
     region = region[r0:r1, c0:c1]
     view = FixedView(coarse, (c0, r0), (r1 - r0, c1 - c0), sigma_drr, gx, gy, region)
     moving_drr = splat_drrs(moving, poses[None], view.projection(), view.shape, coarse.pixel_size)[0]
@@ -658,7 +661,7 @@ def prepare_view(binned: np.ndarray, geometry: CArmGeometry, level: Level, setti
         drr = splat_drrs(list(still), np.tile(np.eye(4), (1, len(still), 1, 1)), view.projection(),
                          view.shape, coarse.pixel_size)[0]
         background.append(_gradients(drr, sigma_drr))
-    if tissue is not None:  # ray cast like the image, so smoothed like it
+    if tissue is not None and not known_tissue:  # ray cast like the image, so filtered like it
         background.append(edges(tissue[window]))
     if background:
         bx, by = sum(b[0] for b in background), sum(b[1] for b in background)
@@ -986,6 +989,7 @@ class TissueDRR:
     image: np.ndarray
     geometry: CArmGeometry
     center: np.ndarray  # LPS: the plane through it, normal to the central ray, carries the image to other geometries
+    scale: float | None = None  # its units in the image's, once fitted (step 1's last level)
     _seen: dict = field(default_factory=dict, repr=False)
 
     @classmethod
@@ -1022,9 +1026,16 @@ def _reference_views(sample: Sampler, pyramids, geometries, level: Level, settin
     hidden = [sample(moving, max(level.sample_mm, 3.0), weighted=False)] if moving else []
     return body, [_require(prepare_view(pyramid[level.downsample], geometries[k], level, settings, body,
                                         np.eye(4)[None], hidden=hidden,
-                                        tissue=tissues[k].at(geometries[k], level.downsample) if tissues else None),
-                           k, reference)
+                                        tissue=tissues[k].at(geometries[k], level.downsample) if tissues else None,
+                                        tissue_scale=tissues[k].scale if tissues else None), k, reference)
                   for k, pyramid in enumerate(pyramids)]
+
+
+def _fit_tissue_scales(tissues, fixed_views) -> None:
+    """Each view's tissue DRR takes the scale its first views fitted (with the reference bones), once."""
+    for tissue, view in zip(tissues or (), fixed_views):
+        if tissue.scale is None:
+            tissue.scale = view.background_scale
 
 
 def solve_geometries(sample: Sampler, pyramids, nominal: list[CArmGeometry], reference: list[int],
@@ -1052,6 +1063,7 @@ def solve_geometries(sample: Sampler, pyramids, nominal: list[CArmGeometry], ref
         with timer.stage("geometry, known: scored"):
             body, fixed_views = _reference_views(sample, pyramids, geometries, level, settings, reference, moving,
                                                  tissues)
+            _fit_tissue_scales(tissues, fixed_views)
             for k, fixed in enumerate(fixed_views):
                 score = float(_score([fixed], body, identity[None], [fixed.projection()], settings.chunk)[0])
                 scores[f"geometry_{k}_{level.downsample}x"] = (score, score)
@@ -1062,6 +1074,7 @@ def solve_geometries(sample: Sampler, pyramids, nominal: list[CArmGeometry], ref
         with timer.stage(f"geometry, {level.downsample}x"):
             body, fixed_views = _reference_views(sample, pyramids, geometries, level, settings, reference, moving,
                                                  tissues)
+            _fit_tissue_scales(tissues, fixed_views)
             sigma = (settings.geometry_sigma_mm, settings.geometry_sigma_deg) if number == 0 else \
                 (level.sigma_mm, level.sigma_deg)
             starts = settings.geometry_starts[number] if number < len(settings.geometry_starts) else 1
@@ -1122,8 +1135,9 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
         poses = np.stack([result.poses[v] for v in moving])
         bound = (settings.max_translation_mm, settings.max_rotation_deg)
 
-        def soft_tissue(k: int, level: Level):  # view k's soft tissue DRR at this level, if any
-            return tissues[k].at(geometries[k], level.downsample) if tissues else None
+        def soft_tissue(k: int, level: Level) -> dict:  # view k's soft tissue DRR at this level, if any
+            return dict(tissue=tissues[k].at(geometries[k], level.downsample), tissue_scale=tissues[k].scale) \
+                if tissues else {}
         for number, level in enumerate(settings.levels):
             bodies = [sample([v], level.sample_mm, v) for v in moving]
             still = [sample(reference, level.sample_mm)]
@@ -1131,7 +1145,7 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
             if number < settings.joint_levels:
                 with timer.stage(f"bodies jointly, {level.downsample}x"):
                     fixed = _seen([prepare_view(pyramid[level.downsample], geometries[k], level, settings, bodies,
-                                                poses, still, tissue=soft_tissue(k, level))
+                                                poses, still, **soft_tissue(k, level))
                                    for k, pyramid in enumerate(pyramids)])
                     if not fixed:
                         continue
@@ -1146,7 +1160,7 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
                     others = _others(sample, reference, moving, current, moving[index], level.sample_mm)
                     fixed = _seen([prepare_view(pyramid[level.downsample], geometries[k], level, settings,
                                                 [bodies[index]], poses[index][None], others,
-                                                tissue=soft_tissue(k, level))
+                                                **soft_tissue(k, level))
                                    for k, pyramid in enumerate(pyramids)])
                     if not fixed:  # outside every detector: left where it was, flagged below
                         continue

@@ -350,12 +350,20 @@ def test_soft_tissue_edges_are_background(tissue_phantom):
     tissue = reg.TissueDRR.cast(sampler.tissue([[1], [2]]), geometry, 1, moving.centroid).at(geometry, 1)
     identity = np.eye(4)[None]
 
-    def gc(background):
-        view = reg.prepare_view(image, geometry, level, settings, [moving], identity, [still], tissue=background)
+    def gc(background, scale=None):
+        view = reg.prepare_view(image, geometry, level, settings, [moving], identity, [still], tissue=background,
+                                tissue_scale=scale)
         return reg._score([view], [moving], identity[None], [view.projection()], 1, "gc")[0], view
     (without, plain), (with_tissue, view) = gc(None), gc(tissue)
     assert with_tissue > without + 0.05, (without, with_tissue)
     assert with_tissue > 0.8, with_tissue
+    # its scale known (the image is in line integrals here): taken out of the image before the filters
+    assert gc(tissue, 1.0)[0] > with_tissue - 0.02, (with_tissue, gc(tissue, 1.0)[0])
+    # without still bodies (the geometry step) the scale is fitted with the optimised bodies' DRR: the
+    # tissue's DRR alone has their outlines (water against muscle) as edges of the opposite sign
+    both = reg.prepare_view(image, geometry, level, settings, [moving, still], np.stack([np.eye(4)] * 2),
+                            tissue=tissue)
+    assert 0.8 < both.background_scale < 1.2, both.background_scale
     # the image's edges away from both blocks' footprints are the bar's
     blocks = reg._footprint([moving, still], np.stack([np.eye(4)] * 2), geometry)
     away = ~reg._near(blocks, 3.0)[view.offset[1]:view.offset[1] + view.shape[0],

@@ -90,6 +90,58 @@ def run_case(folder: Path, settings: RegistrationSettings, names=("ap", "inlet")
 
 
 NOTES = """
+## Session 17: the soft tissue's DRR in the background
+
+Same machine (AMD EPYC, Zen 3, 2 cores). One change, to accuracy; the table above is the bench re-run.
+
+**What the background lacked.** The image is the DRR of the whole patient; the background a body was
+seen against held only the other bodies. Fat against muscle makes edges that the 10 mm high-pass keeps,
+and a small fragment's edges could line up with them. The background now also holds the soft tissue's
+DRR (`tissue_background`): the CT less the bodies' densities (every body's samples take their contrast
+above water from the CT, so water is left where a body is), with a moving fragment's old place filled
+with the tissue around it (a 5 mm Gaussian-weighted mean: the image shows no hole there), ray cast once
+per view on the 4x detector (2 mm planes) when the geometry is close, before step 1's last level, and
+carried to the later geometries through the plane of the reference bones (`TissueDRR`; a test checks it
+against a new cast for a C-arm moved by 1 mm / 0.3 deg). Its scale to the image is fitted with the other
+bodies' DRR, or in step 1 with the reference bones' where they start: the tissue's DRR alone has the
+bones' outlines as edges (water against tissue) of the opposite sign, and fitted on its own the scale
+came out 0 (the first bench run with it in step 1, below, was in effect without it there). The scale is
+a property of the view (the image's units), so step 1's last level fits it once per view and step 2
+takes the scaled tissue DRR out of the image before the high-pass and the gradients: one filtering per
+body and view instead of two (case_013: the 2x body level 4.1 -> 3.1 s).
+
+Session 16's harness (searched from the truth with the geometry known; 22 fragments < 50 mL; mean mm /
+mean deg / median deg):
+
+| background | mm | deg | median deg |
+|---|---|---|---|
+| session 16: the other bodies | 0.28 | 0.52 | 0.36 |
+| + the tissue's DRR (bodies at water), cast at full resolution | 0.26 | 0.41 | 0.36 |
+| the same, subtracted from the image before the high-pass with scale 1 | 0.25 | 0.40 | 0.33 |
+| cast at 2x, 2 mm planes / at 4x and interpolated | 0.25 / 0.26 | 0.42 / 0.40 | 0.33 / 0.32 |
+| the old places filled, on the CT's grid, cast at 4x (**default**) / at 8x | **0.29** / 0.33 | **0.37** / 0.39 | **0.29** / 0.29 |
+| the tissue on a 2 mm grid / the still bones' DRR high-passed as well | 0.31 / 0.33 | 0.41 / 0.42 | 0.31 / 0.33 |
+
+The 20 fragments of 50 mL and more went 0.135 / 0.094 -> 0.15-0.17 / 0.11-0.12 in the harness: for
+them the tissue is no help there, and the bench below shows them unchanged or better.
+
+The 40 cases (nominal geometry; dev runs of this session):
+
+| version | mm | deg | median deg | >= 50 mL deg | < 50 mL deg | success | geometry mm |
+|---|---|---|---|---|---|---|---|
+| session 16 | 0.54 | 0.41 | 0.24 | 0.22 | 0.71 | 99% | 0.31 |
+| tissue in step 2, bodies' places at water | 0.57 | 0.36 | 0.22 | 0.23 | 0.58 | 100% | 0.31 |
+| + old places filled (on every voxel) | 0.58 | 0.36 | 0.23 | 0.21 | 0.59 | 100% | 0.31 |
+| the fill on every second voxel, interpolated | 0.54 | 0.38 | 0.24 | 0.23 | 0.63 | 100% | 0.31 |
+| + step 1's last level, scale fitted on the tissue alone (mostly 0) | 0.54 | 0.36 | 0.25 | 0.22 | 0.58 | 100% | 0.30 |
+| + the scale fitted with the reference bones' DRR | 0.56 | 0.35 | 0.21 | 0.21 | 0.59 | 100% | 0.31 |
+| + that scale kept for step 2, the tissue taken out of the image before its filters (**default**) | 0.51 | 0.37 | 0.20 | 0.22 | 0.62 | 100% | 0.31 |
+
+Rows 3 and 4 differ only in how the fill is approximated, yet by 0.03 deg: that is the bench's spread for
+changes of this size (a handful of small fragments whose searches take another path). The two worst
+cases are now both the geometry's: case_005's inlet view ends 3.3 mm off (its fragments 3.8-4.5 mm, up to
+1.4 deg), case_008's views 0.9 / 0.6 mm off (its 15 mL fragment 3.2 deg; 0.12 deg with the geometry known).
+
 ## Session 16: the DRRs given the image's own blur; small fragments searched again with a wider step
 
 Same machine (AMD EPYC, Zen 3, 2 cores). Two changes, both to accuracy; the table above is the bench re-run.
