@@ -509,7 +509,7 @@ class FixedView:
     gx: np.ndarray
     gy: np.ndarray
     mask: np.ndarray
-    background_scale: float = 0.0     # image / DRR units of the still bodies' DRR taken out of gx, gy
+    background_scale: float = 0.0     # image / DRR units of the background's DRR taken out of gx, gy
     moving_threshold: float = 0.0
     magnitude: np.ndarray | None = None  # of the fixed gradients (gx, gy are unit); None: 1
     _scratch: np.ndarray | None = field(default=None, repr=False)
@@ -1016,6 +1016,10 @@ class TissueDRR:
                                                       mode="nearest").reshape(target.shape)
         return self._seen[key]
 
+    def arguments(self, geometry: CArmGeometry, downsample: int) -> dict:
+        """:func:`prepare_view`'s ``tissue`` and ``tissue_scale`` for this view at a level."""
+        return dict(tissue=self.at(geometry, downsample), tissue_scale=self.scale)
+
 
 def _reference_views(sample: Sampler, pyramids, geometries, level: Level, settings, reference, moving,
                      tissues=None) -> tuple:
@@ -1026,8 +1030,8 @@ def _reference_views(sample: Sampler, pyramids, geometries, level: Level, settin
     hidden = [sample(moving, max(level.sample_mm, 3.0), weighted=False)] if moving else []
     return body, [_require(prepare_view(pyramid[level.downsample], geometries[k], level, settings, body,
                                         np.eye(4)[None], hidden=hidden,
-                                        tissue=tissues[k].at(geometries[k], level.downsample) if tissues else None,
-                                        tissue_scale=tissues[k].scale if tissues else None), k, reference)
+                                        **(tissues[k].arguments(geometries[k], level.downsample) if tissues else {})),
+                           k, reference)
                   for k, pyramid in enumerate(pyramids)]
 
 
@@ -1136,8 +1140,7 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
         bound = (settings.max_translation_mm, settings.max_rotation_deg)
 
         def soft_tissue(k: int, level: Level) -> dict:  # view k's soft tissue DRR at this level, if any
-            return dict(tissue=tissues[k].at(geometries[k], level.downsample), tissue_scale=tissues[k].scale) \
-                if tissues else {}
+            return tissues[k].arguments(geometries[k], level.downsample) if tissues else {}
         for number, level in enumerate(settings.levels):
             bodies = [sample([v], level.sample_mm, v) for v in moving]
             still = [sample(reference, level.sample_mm)]

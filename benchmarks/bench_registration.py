@@ -137,6 +137,13 @@ The 40 cases (nominal geometry; dev runs of this session):
 | + the scale fitted with the reference bones' DRR | 0.56 | 0.35 | 0.21 | 0.21 | 0.59 | 100% | 0.31 |
 | + that scale kept for step 2, the tissue taken out of the image before its filters (**default**) | 0.51 | 0.37 | 0.20 | 0.22 | 0.62 | 100% | 0.31 |
 
+**Time.** The run above averaged 11.1 s wall (19.6 CPU s) per case, with the machine slow at the time
+(load 1.7-2.1; a test run shared it for half a minute): runs of the same code drift by 20-30% on it
+within minutes. Measured fairly, interleaved (session 16's end, 06be7bb, against this code, all 40 cases
+in batches of 5, each batch in fresh processes, alternating which goes first): **8.71 -> 9.49 s wall**
+(16.2 -> 17.1 CPU s), +9%, within the 10 s goal. Its cost: the tissue volume (0.3-0.6 s, part of it
+the bodies' voxels found earlier than they would be anyway) and two casts of 0.2-0.35 s each.
+
 Rows 3 and 4 differ only in how the fill is approximated, yet by 0.03 deg: that is the bench's spread for
 changes of this size (a handful of small fragments whose searches take another path). The two worst
 cases are now both the geometry's: case_005's inlet view ends 3.3 mm off (its fragments 3.8-4.5 mm, up to
