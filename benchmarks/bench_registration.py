@@ -146,8 +146,15 @@ the bodies' voxels found earlier than they would be anyway) and two casts of 0.2
 
 Rows 3 and 4 differ only in how the fill is approximated, yet by 0.03 deg: that is the bench's spread for
 changes of this size (a handful of small fragments whose searches take another path). The two worst
-cases are now both the geometry's: case_005's inlet view ends 3.3 mm off (its fragments 3.8-4.5 mm, up to
-1.4 deg), case_008's views 0.9 / 0.6 mm off (its 15 mL fragment 3.2 deg; 0.12 deg with the geometry known).
+cases are now both the geometry's: case_005's inlet view ends 3.3 mm off (its fragments 3.1-3.8 mm, up to
+1.1 deg), case_008's views 0.9 / 0.6 mm off (its 15 mL fragment 3.25 deg; 0.12 deg with the geometry known).
+
+**Measured and not kept:** casting at 8x (harness 0.39 deg against 0.37); the tissue on a 2 mm grid (0.31
+mm / 0.41 deg against 0.29 / 0.37); the still bones' DRR high-passed like the image (its scale closer to 1,
+0.78-1.04 against 0.72-0.98, but 0.33 / 0.42); the two views cast in two threads (no gain measurable
+against the drift); the tissue in the 4x geometry level as well, cast at 8x after the 8x level (stopped
+after 23 cases: 1.47 mm / 0.87 deg, 95%, against 0.54 / 0.40, 100%: case_005's fragments 12 and 13 ended
+20-33 mm off; case_008's 15 mL fragment 3.25 -> 2.35 deg; why case_005 broke is not known).
 
 ## Session 16: the DRRs given the image's own blur; small fragments searched again with a wider step
 
