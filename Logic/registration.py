@@ -340,10 +340,7 @@ class Sampler:
         if self.ct is None:
             raise ValueError("Sampler.tissue: needs a CT")
         water = float(hu_to_attenuation(0.0))
-        attenuation = sitk.GetArrayFromImage(sitk.Cast(self.ct, sitk.sitkFloat32))
-        attenuation *= water / 1000.0  # hu_to_attenuation, in place: the CT is the largest array here
-        attenuation += water
-        np.maximum(attenuation, 0.0, out=attenuation)
+        attenuation = hu_to_attenuation(sitk.GetArrayViewFromImage(self.ct))
         bodies = [self.voxels_of(values) for values in list(still) + list(moving)]
         for index, density in bodies:
             attenuation[index[:, 0], index[:, 1], index[:, 2]] -= density.astype(np.float32)
@@ -1016,9 +1013,13 @@ class TissueDRR:
                                                       mode="nearest").reshape(target.shape)
         return self._seen[key]
 
-    def arguments(self, geometry: CArmGeometry, downsample: int) -> dict:
-        """:func:`prepare_view`'s ``tissue`` and ``tissue_scale`` for this view at a level."""
-        return dict(tissue=self.at(geometry, downsample), tissue_scale=self.scale)
+
+def _tissue_arguments(tissues: list[TissueDRR] | None, k: int, geometry: CArmGeometry, level: Level) -> dict:
+    """:func:`prepare_view`'s ``tissue`` and ``tissue_scale`` for view ``k`` at ``level`` (none without
+    ``tissues``)."""
+    if not tissues:
+        return {}
+    return dict(tissue=tissues[k].at(geometry, level.downsample), tissue_scale=tissues[k].scale)
 
 
 def _reference_views(sample: Sampler, pyramids, geometries, level: Level, settings, reference, moving,
@@ -1030,8 +1031,7 @@ def _reference_views(sample: Sampler, pyramids, geometries, level: Level, settin
     hidden = [sample(moving, max(level.sample_mm, 3.0), weighted=False)] if moving else []
     return body, [_require(prepare_view(pyramid[level.downsample], geometries[k], level, settings, body,
                                         np.eye(4)[None], hidden=hidden,
-                                        **(tissues[k].arguments(geometries[k], level.downsample) if tissues else {})),
-                           k, reference)
+                                        **_tissue_arguments(tissues, k, geometries[k], level)), k, reference)
                   for k, pyramid in enumerate(pyramids)]
 
 
@@ -1057,13 +1057,15 @@ def solve_geometries(sample: Sampler, pyramids, nominal: list[CArmGeometry], ref
     identity = np.eye(4)[None]
     tissues = None
 
-    def cast():
+    def cast():  # each view's TissueDRR at the current geometries (None without a tissue)
+        if tissue is None:
+            return None
         with timer.stage("soft tissue DRRs"):
             center = sample(reference, settings.levels[-1].sample_mm).centroid
             return [TissueDRR.cast(tissue, g, settings.tissue_downsample, center) for g in geometries]
     if settings.known_geometry:
         level = settings.levels[-1]
-        tissues = cast() if tissue is not None else None
+        tissues = cast()
         with timer.stage("geometry, known: scored"):
             body, fixed_views = _reference_views(sample, pyramids, geometries, level, settings, reference, moving,
                                                  tissues)
@@ -1073,7 +1075,7 @@ def solve_geometries(sample: Sampler, pyramids, nominal: list[CArmGeometry], ref
                 scores[f"geometry_{k}_{level.downsample}x"] = (score, score)
         return geometries, tissues
     for number, level in enumerate(settings.levels):
-        if tissue is not None and number == len(settings.levels) - 1:
+        if number == len(settings.levels) - 1:
             tissues = cast()
         with timer.stage(f"geometry, {level.downsample}x"):
             body, fixed_views = _reference_views(sample, pyramids, geometries, level, settings, reference, moving,
@@ -1138,9 +1140,6 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
     if moving:
         poses = np.stack([result.poses[v] for v in moving])
         bound = (settings.max_translation_mm, settings.max_rotation_deg)
-
-        def soft_tissue(k: int, level: Level) -> dict:  # view k's soft tissue DRR at this level, if any
-            return tissues[k].arguments(geometries[k], level.downsample) if tissues else {}
         for number, level in enumerate(settings.levels):
             bodies = [sample([v], level.sample_mm, v) for v in moving]
             still = [sample(reference, level.sample_mm)]
@@ -1148,7 +1147,7 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
             if number < settings.joint_levels:
                 with timer.stage(f"bodies jointly, {level.downsample}x"):
                     fixed = _seen([prepare_view(pyramid[level.downsample], geometries[k], level, settings, bodies,
-                                                poses, still, **soft_tissue(k, level))
+                                                poses, still, **_tissue_arguments(tissues, k, geometries[k], level))
                                    for k, pyramid in enumerate(pyramids)])
                     if not fixed:
                         continue
@@ -1163,7 +1162,7 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
                     others = _others(sample, reference, moving, current, moving[index], level.sample_mm)
                     fixed = _seen([prepare_view(pyramid[level.downsample], geometries[k], level, settings,
                                                 [bodies[index]], poses[index][None], others,
-                                                **soft_tissue(k, level))
+                                                **_tissue_arguments(tissues, k, geometries[k], level))
                                    for k, pyramid in enumerate(pyramids)])
                     if not fixed:  # outside every detector: left where it was, flagged below
                         continue
