@@ -3,8 +3,7 @@
 Source study section 3.3, Eqs. (9a-b):
 1. geometry (9a): each view's C-arm pose is solved with the reference (undislocated) bodies, which stay
    where the preoperative CT has them: per pyramid level a rigid motion of the C-arm (the bodies' best
-   rigid motion, inverted; the best by GO of ``geometry_starts`` searches, two at the 4x level),
-   optionally followed by a 9-DoF refinement (source position, detector position, detector rotation:
+   rigid motion, inverted; ``geometry_searches``: GO at the coarse levels, GC at the last), optionally followed by a 9-DoF refinement (source position, detector position, detector rotation:
    :meth:`CArmGeometry.perturbed`). The pixels around the fragments that moved are left out of this
    step's mask;
 2. bodies (9b): the dislocated bodies' 6-DoF poses T_3D2D(n) (preoperative -> intraoperative) over all
@@ -15,8 +14,9 @@ Source study section 3.3, Eqs. (9a-b):
    fragment's edges happen to line up with GO but its bone lies inside a neighbour.
 Both steps are CMA-ES searches (:func:`optimise.cma_minimise`) over a resolution pyramid (``Level``:
 detector binning, sample spacing, population, sigma mm / deg, generations), maximising a gradient
-similarity between the fluoroscopy image and a DRR: gradient orientation (GO) for the geometry, gradient
-correlation (GC) for the bodies (``body_searches``, below). A whole population's DRRs are made in one
+similarity between the fluoroscopy image and a DRR: gradient orientation (GO) for the geometry's coarse
+levels, gradient correlation (GC) for its last and for the bodies (``geometry_searches``, ``body_searches``,
+below). A whole population's DRRs are made in one
 vectorised call by splatting the bodies' weighted voxel samples onto the detector (:func:`splat_drrs`),
 on a region of interest around the optimised bodies only.
 
@@ -123,11 +123,23 @@ class Level:
 
 
 @dataclass(frozen=True)
+class GeometrySearch:
+    """How step 1 searches each view's C-arm motion at one level: the :func:`similarity`, the CMA-ES
+    generations (None: the level's), and how many searches (seeds apart, from the same start), the one
+    of the highest similarity kept."""
+    similarity: str = "go"
+    generations: int | None = None
+    starts: int = 1
+
+
+@dataclass(frozen=True)
 class RegistrationSettings:
     """All knobs of :func:`register` (module doc). The first geometry level searches with the C-arm
-    placement uncertainty (``geometry_sigma_*``) instead of the level's sigma; ``geometry_starts``: per
-    level, how many searches step 1 runs for each view (seeds apart, from the same start), keeping the
-    one of highest GO (levels beyond the tuple: one); ``margin_mm`` bounds how
+    placement uncertainty (``geometry_sigma_*``) instead of the level's sigma; ``geometry_searches``:
+    per level, step 1's :class:`GeometrySearch` (levels beyond the tuple: the default one). At the last
+    level GC peaks closer to the true C-arm than GO (searched from it: 0.04 mm / 0.02 deg against 0.16
+    mm / 0.08 deg), and 20 generations left the searches short of either optimum (benchmark notes,
+    session 18). Step 1 records GO whatever it searched with, for the reliability check; ``margin_mm`` bounds how
     far a body may have moved from its starting pose (it sizes the fixed-image mask around the bodies'
     footprint); ``highpass_mm``: the fixed image
     loses its Gaussian blur of this scale (soft tissue's smooth ramps, e.g. the body outline, whose
@@ -142,7 +154,7 @@ class RegistrationSettings:
     times the fraction of its samples deep inside the others (:class:`Obstacles`) beyond
     ``overlap_tolerance``. ``body_searches``: per level (levels beyond the tuple take its last), the
     similarities (:func:`similarity`: "go", "gc" or "go+gc") step 2 searches each body with, one search
-    each; the first one's objective keeps the best result. Step 1 and the reliability check use GO.
+    each; the first one's objective keeps the best result. The reliability check uses GO.
     ``depth_block``: where every view's central ray runs within 35 deg of one voxel axis
     (:func:`depth_axis`), the bodies' voxel blocks are at least this many voxels long along it (1:
     cubic blocks): at the finest level, where a block is one voxel, half the samples to splat for
@@ -161,7 +173,7 @@ class RegistrationSettings:
     levels: tuple = (Level(8, 3.0, 40, 4.0, 4.0, 20), Level(4, 2.0, 20, 1.0, 1.0, 20), Level(2, 1.0, 12, 0.5, 0.5, 20))
     geometry_sigma_mm: float = 8.0
     geometry_sigma_deg: float = 2.0
-    geometry_starts: tuple = (1, 2, 1)
+    geometry_searches: tuple = (GeometrySearch(), GeometrySearch(generations=30), GeometrySearch("gc", 30))
     margin_mm: float = 15.0
     fixed_percentile: float = 50.0
     highpass_mm: float = 10.0
@@ -189,6 +201,10 @@ class RegistrationSettings:
         if not 0 <= self.joint_levels < len(self.levels):  # the last level's own views judge each body
             raise ValueError(f"joint_levels {self.joint_levels}: must leave the last of the {len(self.levels)} "
                              "levels to each body on its own")
+
+    def geometry_search_at(self, number: int) -> GeometrySearch:
+        """Step 1's search at level ``number`` (0 = coarsest)."""
+        return self.geometry_searches[number] if number < len(self.geometry_searches) else GeometrySearch()
 
     def searches_at(self, number: int) -> tuple:
         """The similarities the bodies are searched with at level ``number`` (0 = coarsest)."""
@@ -1083,15 +1099,17 @@ def solve_geometries(sample: Sampler, pyramids, nominal: list[CArmGeometry], ref
             _fit_tissue_scales(tissues, fixed_views)
             sigma = (settings.geometry_sigma_mm, settings.geometry_sigma_deg) if number == 0 else \
                 (level.sigma_mm, level.sigma_deg)
-            starts = settings.geometry_starts[number] if number < len(settings.geometry_starts) else 1
+            search = settings.geometry_search_at(number)
+            searched = replace(level, max_generations=search.generations or level.max_generations)
             for k, fixed in enumerate(fixed_views):
-                # several searches from the same start, the best by GO kept: a search can settle in a wrong basin
-                pose, after, before = max((solve_rigid([fixed], body, identity, level, settings, *sigma,
-                                                       settings.seed + 10 * k + number + 1000 * start)
-                                           for start in range(starts)), key=lambda solved: solved[1])
+                pose, _, _ = max((solve_rigid([fixed], body, identity, searched, settings, *sigma,
+                                              settings.seed + 10 * k + number + 1000 * start, measure=search.similarity)
+                                  for start in range(search.starts)), key=lambda solved: solved[1])
                 # the bodies did not move: the C-arm did, by the inverse
                 geometries[k] = _full_resolution(fixed.geometry.moved(invert(pose[0])), level.downsample)
-                scores[f"geometry_{k}_{level.downsample}x"] = (before, after)
+                before, after = _score([fixed], body, np.stack([identity, pose]), [fixed.projection()],
+                                       settings.chunk)
+                scores[f"geometry_{k}_{level.downsample}x"] = (float(before), float(after))
     if settings.refine_geometry is not None:
         level = settings.refine_geometry
         with timer.stage("geometry, 9-DoF refinement"):

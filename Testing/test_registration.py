@@ -20,7 +20,8 @@ from fracture_reduction.logic.timing import StageTimer
 
 # Small and fast: 2 mm labels, a 160 x 160 detector of 1.92 mm, two pyramid levels, small populations.
 FAST = reg.RegistrationSettings(levels=(reg.Level(1, 4.0, 24, 4.0, 4.0, 25), reg.Level(1, 2.0, 20, 1.0, 1.0, 25)),
-                                geometry_sigma_mm=6.0, geometry_sigma_deg=1.5, refine_geometry=None)
+                                geometry_sigma_mm=6.0, geometry_sigma_deg=1.5, refine_geometry=None,
+                                geometry_searches=(reg.GeometrySearch(), reg.GeometrySearch("gc")))
 MOTION = [3.0, -4.0, 2.5, 0.03, -0.02, 0.035]           # right innominate: preoperative -> intraoperative
 PLACEMENT = [5.0, -3.0, 4.0, 0.012, -0.015, 0.01]       # C-arm placement error about the isocentre
 
@@ -416,7 +417,24 @@ def test_geometry_search_keeps_the_best_of_several_starts(scene):
     # the second start searches with the seed a single search of seed 1000 would use
     first, second = final_go(one_level), final_go(replace(one_level, seed=1000))
     assert first != second
-    np.testing.assert_allclose(final_go(replace(one_level, geometry_starts=(2,))), np.maximum(first, second))
+    np.testing.assert_allclose(final_go(replace(one_level, geometry_searches=(reg.GeometrySearch(starts=2),))),
+                               np.maximum(first, second))
+
+
+def test_a_geometry_searched_by_gc_is_recorded_by_its_go(scene):
+    images = [sitk.GetArrayFromImage(sitk.ReadImage(path)) for path, _ in scene["views"]]
+    nominal = [CArmGeometry.load(path) for _, path in scene["views"]]
+    settings = replace(FAST, levels=FAST.levels[:1], geometry_searches=(reg.GeometrySearch("gc"),))
+    sample, pyramids, scores = reg.Sampler(scene["labels"]), [reg.image_pyramid(i, settings) for i in images], {}
+    solved, _ = reg.solve_geometries(sample, pyramids, nominal, [1, 11], [21], settings, StageTimer(), scores)
+    body, views = reg._reference_views(sample, pyramids, nominal, settings.levels[0], settings, [1, 11], [21])
+    for k, view in enumerate(views):
+        # GO of the bones still, seen from the solved C-arm: the same as the bones moved by its inverse
+        at_start, at_solved = (reg._score([view], body, np.eye(4)[None, None], [view.projection(g)], 25)[0]
+                               for g in (nominal[k], solved[k]))
+        gc_at_solved = reg._score([view], body, np.eye(4)[None, None], [view.projection(solved[k])], 25, "gc")[0]
+        np.testing.assert_allclose(scores[f"geometry_{k}_1x"], (at_start, at_solved), rtol=1e-5)
+        assert at_solved > at_start and abs(gc_at_solved - at_solved) > 0.01
 
 
 def test_body_searches_keep_the_best_by_the_first_similarity(scene):
@@ -442,8 +460,8 @@ def test_small_fragments_are_searched_again_with_a_wider_step(scene, monkeypatch
     settings = replace(FAST, body_searches=(("gc",),), small_fragment_sigma=(1.5, 3.0))
     runs, search = [], reg.solve_rigid
 
-    def spied(views, bodies, initial, level, settings, sigma_mm, sigma_deg, *rest):
-        solved = search(views, bodies, initial, level, settings, sigma_mm, sigma_deg, *rest)
+    def spied(views, bodies, initial, level, settings, sigma_mm, sigma_deg, *rest, **named):
+        solved = search(views, bodies, initial, level, settings, sigma_mm, sigma_deg, *rest, **named)
         if bodies[0].label == 21 and level.sample_mm == settings.levels[-1].sample_mm:  # the last level
             runs.append(((sigma_mm, sigma_deg), level.max_generations, solved))
         return solved

@@ -90,6 +90,72 @@ def run_case(folder: Path, settings: RegistrationSettings, names=("ap", "inlet")
 
 
 NOTES = """
+## Session 18: the C-arm's last level by gradient correlation, and searched to convergence
+
+Same kind of machine (AMD EPYC, Zen 3, 2 cores), slower today: session 17's code took 10.28 s per
+registration in this session's A/B against 9.49 s in session 17's. One change, to step 1; the table above
+is the bench re-run.
+
+**What limited the geometry.** A dev harness searched the geometry's last level (2x) from the *true*
+C-arm (the views prepared at it, the soft tissue cast at it; cases 0-19, 40 views). Mean reprojection of
+the dislocated fragments' centroids at the detector / rotation of the C-arm (its out-of-plane part):
+
+| searched from the truth with | mm | deg (out of plane) |
+|---|---|---|
+| GO (step 1's similarity until now) | 0.155 | 0.075 (0.069) |
+| GC | **0.037** | **0.020** (0.018) |
+
+The same cases as the pipeline solved them, from the 4x result: 0.435 mm / 0.133 deg. So the search
+ended far short of GO's optimum, and GC's lies four times closer to the truth. Traced on case_005 (its
+inlet view started 66 mm off at the detector): the 8x searches of five seeds ended 5-10 mm off, below the
+truth's GO; with 50 generations all ended 4.2 mm off (GO 0.4246 against 0.4089 at the truth: the 8x
+objective is biased there); 4x with 50 generations from there reached 0.3-0.8 mm, where 20 had stayed 3 mm off.
+
+Variants on cases 0-19 (dev runs through `register`; geometry at the 4x and 2x levels as above, then
+the fragments' mean errors; session 17's default first):
+
+| 4x geometry | 2x geometry | 4x mm / deg | 2x mm / deg | fragments mm / deg |
+|---|---|---|---|---|
+| GO, 2 starts x 20 generations | GO, 20 | 0.572 / 0.239 | 0.435 / 0.133 | 0.539 / 0.378 |
+| GO, 2 x 20 | GO, 2 starts x 20 | 0.572 / 0.239 | 0.377 / 0.126 | 0.608 / 0.370 |
+| GO, 2 x 20 | GO, 40 | 0.572 / 0.239 | 0.248 / 0.106 | 0.405 / 0.304 |
+| GO, 1 x 20 | GO, 40 | 0.761 / 0.280 | 0.260 / 0.104 | 0.393 / 0.306 |
+| GO, 1 x 40 | GO, 40 | 0.375 / 0.208 | 0.202 / 0.108 | 0.314 / 0.312 |
+| GO, 1 x 40 | GO, 40, population 8 | 0.375 / 0.208 | 0.264 / 0.107 | 0.491 / 0.300 |
+| GO, 1 x 40 | GC, 20 | 0.375 / 0.208 | 0.236 / 0.085 | 0.404 / 0.270 |
+| GO, 1 x 40 | **GC, 40** | 0.375 / 0.208 | **0.119 / 0.063** | **0.273 / 0.276** |
+
+On cases 20-39, 4x 1 x 40 with GO 40 at 2x gave 0.217 mm / 0.094 deg and fragments 0.383 / 0.283; with GC
+40 at 2x 0.089 / 0.045 and 0.311 / 0.282 (session 17's default: 0.359 deg on these). All 40 cases:
+
+| 4x geometry | 2x geometry | 2x mm / deg | fragments mm / deg | worst fragment deg |
+|---|---|---|---|---|
+| GO, 1 x 20 | GC, 40 | 0.157 / 0.062 | 0.333 / 0.317 | 2.17 |
+| GO, 1 x 30 | GC, 30 (**default**) | 0.188 / 0.066 | 0.307 / 0.274 | 1.36 |
+| GO, 1 x 40 | GC, 40 | | 0.292 / 0.279 (bench run: geometry 0.08 mm) | 1.39 |
+
+Step 1 now searches per level by `geometry_searches` (`GeometrySearch`: similarity, generations,
+starts): GO for 20 generations at 8x, GO for 30 at 4x (one search instead of two of 20), GC for 30 at 2x.
+It records GO at the start and the solution whatever it searched with, for the reliability check (a test
+checks that against GO computed from the solved geometry's projection). The table above: **0.31 mm /
+0.27 deg** (median 0.24 / 0.20), 100%, all flagged reliable, fragments >= 50 mL 0.17 deg, < 50 mL 0.44 deg,
+geometry 0.14 mm (0.31 before). case_005's fragments went from 3.1-3.8 mm to
+0.24-0.29 mm (0.31-0.42 deg); case_008's 15 mL fragment from 3.25 deg to 0.92.
+With the solved geometry the fragments now come within 0.04 deg of the calibrated C-arm's bench
+(`registration_known_geometry.md`: 0.23 deg; step 1 does not run there, so it is unchanged).
+
+**Time.** Interleaved A/B of session 17's end (38f2c2a) against this code, all 40 cases in batches of 5,
+each batch in fresh processes, alternating which goes first: **10.28 -> 10.67 s wall** (18.35 -> 19.07 CPU
+s), +3.8%: 4x gives up 10 generations per view and 2x gains 10 (a 2x generation of the reference bones
+costs about 34 ms: 22 ms splatting 250 k samples twelve times, 12 ms the similarity kernel). The table's own
+run averaged 11.7 s with load up to 2.2. On session 17's machine speed (its A/B: 9.49 s for the old code)
+this would be about 9.85 s; on today's, neither version is within 10 s.
+
+**Measured and not kept:** two 2x searches instead of one longer one (above); population 8 at 2x (its
+translation 0.49 mm); 40 generations at both levels (0.28 deg, no better than the default, for about 1 s more by the cost per
+generation); pycma's
+options for less overhead per generation (about 1 ms per ask / tell whatever the logging options).
+
 ## Session 17: the soft tissue's DRR in the background
 
 Same machine (AMD EPYC, Zen 3, 2 cores). One change, to accuracy; the table above is the bench re-run.
@@ -766,7 +832,8 @@ def table(results: list[dict], names, settings: RegistrationSettings, started: s
              + ", ground-truth labels, CT-weighted DRRs.", "",
              f"Settings: levels {[tuple(vars(l).values()) for l in settings.levels]} (downsample, sample mm, "
              f"population, sigma mm, sigma deg, max generations), geometry sigma {settings.geometry_sigma_mm} mm / "
-             f"{settings.geometry_sigma_deg} deg, geometry searches per level {settings.geometry_starts}, the bodies' "
+             f"{settings.geometry_sigma_deg} deg, geometry searches per level {[tuple(vars(g).values()) for g in settings.geometry_searches]} "
+             f"(similarity, generations, starts), the bodies' "
              f"similarities per level {settings.body_searches} (the first picks), 9-DoF refinement "
              f"{tuple(vars(settings.refine_geometry).values()) if settings.refine_geometry else 'off'}, voxel blocks "
              f"at least {settings.depth_block} voxels long along the views' common depth axis, fragments under "
