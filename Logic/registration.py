@@ -3,7 +3,8 @@
 Source study section 3.3, Eqs. (9a-b):
 1. geometry (9a): each view's C-arm pose is solved with the reference (undislocated) bodies, which stay
    where the preoperative CT has them: per pyramid level a rigid motion of the C-arm (the bodies' best
-   rigid motion, inverted; ``geometry_searches``: GO at the coarse levels, GC at the last), optionally followed by a 9-DoF refinement (source position, detector position, detector rotation:
+   rigid motion, inverted; ``geometry_searches``: GO at the coarse levels, GC at the last), optionally
+   followed by a 9-DoF refinement (source position, detector position, detector rotation:
    :meth:`CArmGeometry.perturbed`). The pixels around the fragments that moved are left out of this
    step's mask;
 2. bodies (9b): the dislocated bodies' 6-DoF poses T_3D2D(n) (preoperative -> intraoperative) over all
@@ -139,8 +140,8 @@ class RegistrationSettings:
     per level, step 1's :class:`GeometrySearch` (levels beyond the tuple: the default one). At the last
     level GC peaks closer to the true C-arm than GO (searched from it: 0.04 mm / 0.02 deg against 0.16
     mm / 0.08 deg), and 20 generations left the searches short of either optimum (benchmark notes,
-    session 18). Step 1 records GO whatever it searched with, for the reliability check; ``margin_mm`` bounds how
-    far a body may have moved from its starting pose (it sizes the fixed-image mask around the bodies'
+    session 18). Step 1 records GO whatever it searched with, for the reliability check; ``margin_mm``
+    bounds how far a body may have moved from its starting pose (it sizes the fixed-image mask around the bodies'
     footprint); ``highpass_mm``: the fixed image
     loses its Gaussian blur of this scale (soft tissue's smooth ramps, e.g. the body outline, whose
     coherent gradients a small fragment's edges could otherwise align with); ``refine_geometry``: the level of the final 9-DoF geometry search (None: rigid C-arm
