@@ -137,7 +137,7 @@ class GeometrySearch:
 class RegistrationSettings:
     """All knobs of :func:`register` (module doc). The first geometry level searches with the C-arm
     placement uncertainty (``geometry_sigma_*``) instead of the level's sigma; ``geometry_searches``:
-    per level, step 1's :class:`GeometrySearch` (levels beyond the tuple: the default one). At the last
+    per level, step 1's :class:`GeometrySearch` (levels beyond the tuple take its last). At the last
     level GC peaks closer to the true C-arm than GO (searched from it: 0.04 mm / 0.02 deg against 0.16
     mm / 0.08 deg), and 20 generations left the searches short of either optimum (benchmark notes,
     session 18). Step 1 records GO whatever it searched with, for the reliability check; ``margin_mm``
@@ -205,7 +205,7 @@ class RegistrationSettings:
 
     def geometry_search_at(self, number: int) -> GeometrySearch:
         """Step 1's search at level ``number`` (0 = coarsest)."""
-        return self.geometry_searches[number] if number < len(self.geometry_searches) else GeometrySearch()
+        return self.geometry_searches[min(number, len(self.geometry_searches) - 1)]
 
     def searches_at(self, number: int) -> tuple:
         """The similarities the bodies are searched with at level ``number`` (0 = coarsest)."""
