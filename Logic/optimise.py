@@ -11,10 +11,12 @@ def cma_minimise(objective, dimension: int, stds, population: int, max_generatio
     """Minimise ``objective`` from the origin; it maps candidates (K, dimension) to values (K,).
 
     ``stds``: the initial step per coordinate (CMA_stds, with sigma0 = 1). Returns the best candidate
-    seen, its value, and the value at the start."""
+    seen, its value, and the value at the start. Each call draws from its own generator seeded by
+    ``seed`` (the stream pycma's own seeding would give), so that searches may run concurrently."""
     start = float(objective(np.zeros((1, dimension)))[0])
     strategy = cma.CMAEvolutionStrategy(np.zeros(dimension), 1.0, {
-        "popsize": population, "CMA_stds": list(stds), "maxiter": max_generations, "seed": seed + 1,
+        "popsize": population, "CMA_stds": list(stds), "maxiter": max_generations,
+        "randn": np.random.RandomState(seed + 1).randn,
         "verbose": -9, "tolfun": tolfun, "tolx": tolx})
     best_x, best_f = np.zeros(dimension), start
     while not strategy.stop():

@@ -73,7 +73,10 @@ muscle makes edges the high-pass keeps; searched from the truth with the geometr
 under 50 mL came to rest 0.52 deg away without it, 0.37 with it (benchmark notes, session 17).
 
 Run time: splatting and the GO sum are compiled loops (numba) over the population's candidates, shared
-out among the cores (``NUMBA_NUM_THREADS``; the study's workers set it to their share of the cores). A
+out among the cores (``NUMBA_NUM_THREADS``; the study's workers set it to their share of the cores).
+Independent searches (the views' geometries, a body's searches by each similarity) run at once on
+that many threads (:func:`_concurrently`), each with its own random generator, so the results are
+those of running them one after the other. A
 ray cannot tell apart the voxels along it, so where the views share a depth axis the voxel blocks are
 longer along it (``depth_block``): half the samples at the finest level.
 
@@ -86,9 +89,11 @@ transforms act.
 from __future__ import annotations
 
 import logging
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
-from functools import cached_property
+from functools import cache, cached_property, partial
 from pathlib import Path
 
 import numba
@@ -438,7 +443,7 @@ def splat_drrs(bodies: list[Body] | PackedSamples, poses: np.ndarray, projection
 _SPLAT_BLOCK = 1024  # samples projected at once before they are spread (keeps both loops in cache)
 
 
-@numba.njit(cache=True, fastmath=True, parallel=True)
+@numba.njit(cache=True, fastmath=True, parallel=True, nogil=True)
 def _splat(xs, ys, zs, weights, starts, combined, images):
     """The splatting loop of :func:`splat_drrs`: each sample's four bilinear corners receive w / w_h^2
     (``weights`` already divided by the pixel area). Candidates are shared out among the cores; each
@@ -526,7 +531,7 @@ class FixedView:
     background_scale: float = 0.0     # image / DRR units of the background's DRR taken out of gx, gy
     moving_threshold: float = 0.0
     magnitude: np.ndarray | None = None  # of the fixed gradients (gx, gy are unit); None: 1
-    _scratch: np.ndarray | None = field(default=None, repr=False)
+    _scratch: dict = field(default_factory=dict, repr=False)  # per thread: searches may run concurrently
 
     @cached_property
     def mask_pixels(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -539,11 +544,12 @@ class FixedView:
                 self.gy[rows, cols].astype(np.float32), magnitude.astype(np.float32))
 
     def scratch(self, count: int) -> np.ndarray:
-        """A float32 array (at least ``count``, rows, cols) kept with the view for rendering DRRs into
-        (:func:`splat_drrs` ``out``); its contents are overwritten by each use."""
-        if self._scratch is None or len(self._scratch) < count:
-            self._scratch = np.empty((count,) + tuple(self.shape), np.float32)
-        return self._scratch
+        """A float32 array (at least ``count``, rows, cols) kept with the view, one per calling thread,
+        for rendering DRRs into (:func:`splat_drrs` ``out``); its contents are overwritten by each use."""
+        thread = threading.get_ident()
+        if thread not in self._scratch or len(self._scratch[thread]) < count:
+            self._scratch[thread] = np.empty((count,) + tuple(self.shape), np.float32)
+        return self._scratch[thread]
 
     @cached_property
     def taps(self) -> tuple[np.ndarray, np.ndarray]:
@@ -756,7 +762,7 @@ def _gaussian_taps(sigma: float, truncate: float = 3.0) -> tuple[np.ndarray, np.
     return phi.astype(np.float32), (x / sigma ** 2 * phi).astype(np.float32)
 
 
-@numba.njit(cache=True, fastmath=True, parallel=True)
+@numba.njit(cache=True, fastmath=True, parallel=True, nogil=True)
 def _similarity_kernel(drrs, smooth, derivative, row_starts, cols, fixed_gx, fixed_gy, magnitude, threshold2, scores,
                        moving):
     """For each DRR, row by row: its Gaussian-derivative gradients with scipy.ndimage's "reflect"
@@ -875,7 +881,7 @@ class Obstacles:
         return fraction
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True, parallel=True, nogil=True)
 def _occupied_fraction(occupied, to_grid, points, fraction):
     """fraction[k] = the share of ``points`` whose grid voxel under ``to_grid[k]`` is ``occupied``."""
     nz, ny, nx = occupied.shape
@@ -1046,10 +1052,10 @@ def _reference_views(sample: Sampler, pyramids, geometries, level: Level, settin
     left out of the masks; ``tissues``: each view's :class:`TissueDRR` as background, or None)."""
     body = [sample(reference, level.sample_mm)]
     hidden = [sample(moving, max(level.sample_mm, 3.0), weighted=False)] if moving else []
-    return body, [_require(prepare_view(pyramid[level.downsample], geometries[k], level, settings, body,
-                                        np.eye(4)[None], hidden=hidden,
-                                        **_tissue_arguments(tissues, k, geometries[k], level)), k, reference)
-                  for k, pyramid in enumerate(pyramids)]
+    views = _concurrently([partial(prepare_view, pyramid[level.downsample], geometries[k], level, settings, body,
+                                   np.eye(4)[None], hidden=hidden, **_tissue_arguments(tissues, k, geometries[k], level))
+                           for k, pyramid in enumerate(pyramids)])
+    return body, [_require(view, k, reference) for k, view in enumerate(views)]
 
 
 def _fit_tissue_scales(tissues, fixed_views) -> None:
@@ -1079,7 +1085,8 @@ def solve_geometries(sample: Sampler, pyramids, nominal: list[CArmGeometry], ref
             return None
         with timer.stage("soft tissue DRRs"):
             center = sample(reference, settings.levels[-1].sample_mm).centroid
-            return [TissueDRR.cast(tissue, g, settings.tissue_downsample, center) for g in geometries]
+            return _concurrently([partial(TissueDRR.cast, tissue, g, settings.tissue_downsample, center)
+                                  for g in geometries])
     if settings.known_geometry:
         level = settings.levels[-1]
         tissues = cast()
@@ -1102,10 +1109,11 @@ def solve_geometries(sample: Sampler, pyramids, nominal: list[CArmGeometry], ref
                 (level.sigma_mm, level.sigma_deg)
             search = settings.geometry_search_at(number)
             searched = replace(level, max_generations=search.generations or level.max_generations)
+            solved = _concurrently([partial(solve_rigid, [fixed], body, identity, searched, settings, *sigma,
+                                            settings.seed + 10 * k + number + 1000 * start, measure=search.similarity)
+                                    for k, fixed in enumerate(fixed_views) for start in range(search.starts)])
             for k, fixed in enumerate(fixed_views):
-                pose, _, _ = max((solve_rigid([fixed], body, identity, searched, settings, *sigma,
-                                              settings.seed + 10 * k + number + 1000 * start, measure=search.similarity)
-                                  for start in range(search.starts)), key=lambda solved: solved[1])
+                pose, _, _ = max(solved[k * search.starts:(k + 1) * search.starts], key=lambda found: found[1])
                 # the bodies did not move: the C-arm did, by the inverse
                 geometries[k] = _full_resolution(fixed.geometry.moved(invert(pose[0])), level.downsample)
                 before, after = _score([fixed], body, np.stack([identity, pose]), [fixed.projection()],
@@ -1179,10 +1187,10 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
                 for index in sorted(range(len(moving)), key=lambda i: -bodies[i].weights.sum()):
                     current = dict(zip(moving, poses))
                     others = _others(sample, reference, moving, current, moving[index], level.sample_mm)
-                    fixed = _seen([prepare_view(pyramid[level.downsample], geometries[k], level, settings,
-                                                [bodies[index]], poses[index][None], others,
-                                                **_tissue_arguments(tissues, k, geometries[k], level))
-                                   for k, pyramid in enumerate(pyramids)])
+                    fixed = _seen(_concurrently([partial(
+                        prepare_view, pyramid[level.downsample], geometries[k], level, settings, [bodies[index]],
+                        poses[index][None], others, **_tissue_arguments(tissues, k, geometries[k], level))
+                        for k, pyramid in enumerate(pyramids)]))
                     if not fixed:  # outside every detector: left where it was, flagged below
                         continue
                     # the others as obstacles, from samples no finer than the obstacles' 2 mm grid
@@ -1196,9 +1204,9 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
                         search = replace(level, max_generations=max(level.max_generations,
                                                                     settings.small_fragment_generations))
                         runs.append((searches[0], *settings.small_fragment_sigma, seed + index + 500))
-                    solved = [solve_rigid(fixed, [bodies[index]], poses[index][None], search, settings, sigma_mm,
-                                          sigma_deg, run_seed, bound, obstacles, measure)
-                              for measure, sigma_mm, sigma_deg, run_seed in runs]
+                    solved = _concurrently([partial(solve_rigid, fixed, [bodies[index]], poses[index][None], search,
+                                                    settings, sigma_mm, sigma_deg, run_seed, bound, obstacles, measure)
+                                            for measure, sigma_mm, sigma_deg, run_seed in runs])
                     found = np.stack([pose for pose, _, _ in solved])
                     projections = [view.projection() for view in fixed]
                     values = _score(fixed, [bodies[index]], found, projections, settings.chunk,
@@ -1219,6 +1227,23 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
             result.reliable[label] = False
     result.seconds = dict(timer.seconds, total=timer.total)
     return result
+
+
+@cache
+def _threads(count: int) -> ThreadPoolExecutor:
+    return ThreadPoolExecutor(count, thread_name_prefix="registration")
+
+
+def _concurrently(jobs: list) -> list:
+    """The results of calling each of ``jobs`` (callables without arguments), in their order, run at
+    once on as many threads as the process has cores for numba (``NUMBA_NUM_THREADS``). They must be
+    independent: each a search with its own seed and generator (:func:`optimise.cma_minimise`), or
+    one view's preparation. Their compiled loops run without the GIL, so one search's kernels fill the
+    cores while another's CMA-ES update runs in Python (measured: about 9% off a registration)."""
+    count = min(len(jobs), numba.config.NUMBA_NUM_THREADS)
+    if count <= 1:
+        return [job() for job in jobs]
+    return [future.result() for future in [_threads(count).submit(job) for job in jobs]]
 
 
 def _depth(labels: sitk.Image, geometries: list[CArmGeometry], settings: RegistrationSettings):

@@ -470,9 +470,24 @@ def test_small_fragments_are_searched_again_with_a_wider_step(scene, monkeypatch
     assert [(sigma, generations) for sigma, generations, _ in runs] == [((1.0, 1.0), 25)]  # not small: one search
     runs.clear()
     result = reg.register(scene["labels"], views, [1, 11], settings=replace(settings, small_fragment_ml=1e6))
-    assert [(sigma, generations) for sigma, generations, _ in runs] == [((1.0, 1.0), 60), ((1.5, 3.0), 60)]
+    # the two searches run concurrently, so they may finish in either order
+    assert sorted((sigma, generations) for sigma, generations, _ in runs) == [((1.0, 1.0), 60), ((1.5, 3.0), 60)]
     best = max((solved for _, _, solved in runs), key=lambda solved: solved[1])
     np.testing.assert_allclose(result.poses[21], best[0][0])  # the better of the two by GC is kept
+
+
+def test_concurrent_searches_give_the_results_of_one_after_the_other(scene, monkeypatch):
+    images = [sitk.GetArrayFromImage(sitk.ReadImage(path)) for path, _ in scene["views"]]
+    views = list(zip(images, [CArmGeometry.load(path) for _, path in scene["views"]]))
+    settings = replace(FAST, levels=FAST.levels[:1], small_fragment_ml=1e6)  # a body searched twice
+    monkeypatch.setattr(reg.numba.config, "NUMBA_NUM_THREADS", 2)
+    together = reg.register(scene["labels"], views, [1, 11], settings=settings)
+    monkeypatch.setattr(reg.numba.config, "NUMBA_NUM_THREADS", 1)
+    alone = reg.register(scene["labels"], views, [1, 11], settings=settings)
+    np.testing.assert_array_equal(together.poses[21], alone.poses[21])
+    for concurrent, sequential in zip(together.geometries, alone.geometries):
+        np.testing.assert_array_equal(concurrent.projection_matrix, sequential.projection_matrix)
+    assert together.scores == alone.scores
 
 
 def test_penalties_grow_with_the_motion_beyond_the_bound(phantom):
