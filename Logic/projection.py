@@ -20,6 +20,7 @@ import math
 import re
 from pathlib import Path
 
+import numba
 import numpy as np
 import SimpleITK as sitk
 from scipy.spatial.transform import Rotation
@@ -387,16 +388,19 @@ def hu_to_attenuation(hu, mu_water: float = 0.02):
         mu = sitk.GetImageFromArray(hu_to_attenuation(sitk.GetArrayViewFromImage(hu), mu_water))
         mu.CopyInformation(hu)
         return mu
-    hu = np.asarray(hu, dtype=np.float32)
-    return np.maximum(np.float32(mu_water) * (1.0 + hu / np.float32(1000.0)), 0.0).astype(np.float32)
+    mu = np.array(hu, dtype=np.float32)  # a copy, then worked on in place: a CT is ~100 MB of float32
+    mu /= np.float32(1000.0)
+    mu += np.float32(1.0)
+    mu *= np.float32(mu_water)
+    return np.maximum(mu, np.float32(0.0), out=mu)
 
 
-def _crop_to_support(volume: sitk.Image) -> sitk.Image | None:
-    """The sub-volume holding all non-zero voxels plus one voxel of margin (None if all zero).
-
-    With the margin the trilinear interpolant is unchanged everywhere, so the DRR is too; a masked
-    fragment or a body inside air then costs only its own extent."""
-    nonzero = sitk.GetArrayViewFromImage(volume) != 0
+def _support(array: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """The index box (start, stop) (i, j, k) of the non-zero voxels of ``array`` (k, j, i) plus one
+    voxel of margin, clipped to the array (None if all zero). With the margin the trilinear
+    interpolant is unchanged everywhere, so a DRR is too; a masked fragment or a body inside air then
+    costs only its own extent."""
+    nonzero = array != 0
     if not nonzero.any():
         return None
     low, high = [], []
@@ -404,50 +408,7 @@ def _crop_to_support(volume: sitk.Image) -> sitk.Image | None:
         present = np.flatnonzero(nonzero.any(axis=axes))
         low.append(present[0])
         high.append(present[-1])
-    size = np.array(volume.GetSize())
-    start = np.maximum(np.array(low) - 1, 0)
-    stop = np.minimum(np.array(high) + 2, size)
-    if np.array_equal(start, 0) and np.array_equal(stop, size):
-        return volume
-    return sitk.RegionOfInterest(volume, (stop - start).tolist(), start.tolist())
-
-
-def _box_corners(volume: sitk.Image) -> tuple[np.ndarray, np.ndarray]:
-    """LPS corners (8, 3) of the volume's extent (voxel faces, index -0.5 .. size-0.5) and the
-    (12, 2) corner pairs forming its edges."""
-    size = np.array(volume.GetSize(), dtype=float)
-    bits = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], dtype=float)
-    corners = apply_transform(index_to_physical_matrix(volume), bits * size - 0.5)
-    edges = np.array([(a, b) for a in range(8) for b in range(a + 1, 8)
-                      if np.abs(bits[a] - bits[b]).sum() == 1])
-    return corners, edges
-
-
-def _plane_footprints(geometry: CArmGeometry, corners, edges, depths) -> np.ndarray:
-    """For each plane at ``depths`` (mm from the source along the detector normal), the pixel
-    rectangle [c0, c1, r0, r1] (inclusive, clipped to the detector) whose rays cross the volume box
-    in that plane; c0 > c1 when none do. Vectorised over planes."""
-    corner_depth = (corners - geometry.source) @ geometry.detector_normal
-    a, b = corners[edges[:, 0]], corners[edges[:, 1]]
-    da, db = corner_depth[edges[:, 0]], corner_depth[edges[:, 1]]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = (depths[:, None] - da) / (db - da)                                   # (K, 12)
-    valid = (t >= 0) & (t <= 1) & np.isfinite(t)
-    points = a + np.where(valid, t, 0.0)[..., None] * (b - a)                    # (K, 12, 3)
-    pixels = geometry.project(points.reshape(-1, 3)).reshape(len(depths), len(edges), 2)
-    pixels[~valid] = np.nan
-    rows, cols = geometry.shape
-    rect = np.full((len(depths), 4), [0, -1, 0, -1], dtype=np.int64)
-    hit = valid.any(axis=1)
-    if hit.any():
-        with np.errstate(invalid="ignore"):
-            low = np.floor(np.nanmin(pixels[hit], axis=1))
-            high = np.ceil(np.nanmax(pixels[hit], axis=1))
-        rect[hit, 0] = np.maximum(low[:, 0], 0)
-        rect[hit, 1] = np.minimum(high[:, 0], cols - 1)
-        rect[hit, 2] = np.maximum(low[:, 1], 0)
-        rect[hit, 3] = np.minimum(high[:, 1], rows - 1)
-    return rect
+    return np.maximum(np.array(low) - 1, 0), np.minimum(np.array(high) + 2, array.shape[::-1])
 
 
 def line_integrals(volume: sitk.Image, geometry: CArmGeometry, step_mm: float | None = None) -> np.ndarray:
@@ -456,59 +417,102 @@ def line_integrals(volume: sitk.Image, geometry: CArmGeometry, step_mm: float | 
 
     The volume is sampled by trilinear interpolation on planes parallel to the detector, ``step_mm``
     apart along its normal (default: the smallest voxel spacing), spanning only the depth range of
-    the bounding box of its non-zero voxels (clipped to the source-detector segment); each plane is
-    resampled only over the pixels whose rays cross that box there. Each plane is one multi-threaded SimpleITK
-    resampling of a detector-shaped grid, so memory stays O(rows * cols). Midpoint rule: the sum of
-    the samples times each ray's step length (``step * |pixel - source| / source_to_detector``).
-    Outside the box the volume is 0; within half a voxel of the outermost voxel centres it is
-    extended by its edge values, so a uniform volume integrates to mu times the chord of its box."""
+    the bounding box of its non-zero voxels (clipped to the source-detector segment). Midpoint rule:
+    the sum of the samples times each ray's step length (``step * |pixel - source| /
+    source_to_detector``). Outside the box the volume is 0; within half a voxel of the outermost
+    voxel centres it is extended by its edge values (ITK's linear interpolator), so a uniform volume
+    integrates to mu times the chord of its box. A compiled loop, each detector row on one core, each
+    ray over only the planes where it is inside the box."""
     if not isinstance(volume, sitk.Image) or volume.GetDimension() != 3 or volume.GetNumberOfComponentsPerPixel() != 1:
         raise InputError("line_integrals: volume must be a scalar 3D SimpleITK image (attenuation per mm)")
     if not isinstance(geometry, CArmGeometry):
         raise InputError("line_integrals: geometry must be a CArmGeometry")
     step = min(volume.GetSpacing()) if step_mm is None else _positive(step_mm, "step_mm")
-    if volume.GetPixelID() != sitk.sitkFloat32:
-        volume = sitk.Cast(volume, sitk.sitkFloat32)
     rows, cols = geometry.shape
-    source, normal, pixel = geometry.source, geometry.detector_normal, geometry.pixel_size
     focal = geometry.source_to_detector_mm
     total = np.zeros((rows, cols), dtype=np.float64)
-    volume = _crop_to_support(volume)
-    if volume is None:
+    array = sitk.GetArrayViewFromImage(volume)
+    box = _support(array)
+    if box is None:
         return total.astype(np.float32)
-
-    corners, edges = _box_corners(volume)
-    corner_depth = (corners - source) @ normal
-    near, far = max(corner_depth.min(), 1e-3), min(corner_depth.max(), focal)
+    start, stop = box
+    bits = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], dtype=float)
+    to_physical = index_to_physical_matrix(volume)
+    corners = apply_transform(to_physical, start - 0.5 + bits * (stop - start))  # the box's voxel faces
+    depth = (corners - geometry.source) @ geometry.detector_normal
+    near, far = max(depth.min(), 1e-3), min(depth.max(), focal)
     if far <= near:
         return total.astype(np.float32)
     count = max(int(math.ceil((far - near) / step)), 1)
     step = (far - near) / count                      # planes tile [near, far] exactly
-    depths = near + (np.arange(count) + 0.5) * step
-    footprints = _plane_footprints(geometry, corners, edges, depths)
-
-    # A plane at depth d is the detector grid scaled by d / focal towards the source: an axis-aligned
-    # 2D grid, so ITK's fast linear-transform resampling applies. Its third axis has one sample.
-    u, v = geometry.detector_u, geometry.detector_v
-    corner_pixel = geometry.detector_center - ((cols - 1) / 2.0) * pixel * u - ((rows - 1) / 2.0) * pixel * v
-    resampler = sitk.ResampleImageFilter()
-    resampler.SetInterpolator(sitk.sitkLinear)
-    resampler.SetOutputPixelType(sitk.sitkFloat32)
-    resampler.SetDefaultPixelValue(0.0)
-    resampler.SetOutputDirection(np.column_stack([u, v, normal]).ravel().tolist())
-    for depth, (c0, c1, r0, r1) in zip(depths, footprints):
-        if c0 > c1 or r0 > r1:
-            continue
-        scale = depth / focal
-        first = corner_pixel + c0 * pixel * u + r0 * pixel * v
-        resampler.SetOutputOrigin((source + scale * (first - source)).tolist())
-        resampler.SetOutputSpacing((scale * pixel, scale * pixel, 1.0))
-        resampler.SetSize((int(c1 - c0 + 1), int(r1 - r0 + 1), 1))
-        plane = resampler.Execute(volume)  # keep a reference: the array view does not
-        total[r0:r1 + 1, c0:c1 + 1] += sitk.GetArrayViewFromImage(plane)[0]
-
-    ray_length = np.linalg.norm(geometry.pixel_positions() - source, axis=-1)
+    # rays in continuous index coordinates (i, j, k): at depth d the ray to a pixel is at
+    # source + (d / focal) (pixel - source), its source point plus d times a direction
+    to_index = np.linalg.inv(to_physical)
+    source = apply_transform(to_index, geometry.source[None])[0]
+    directions = (apply_transform(to_index, geometry.pixel_positions().reshape(-1, 3)) - source) / focal
+    if array.dtype != np.float32:
+        array = array.astype(np.float32)
+    _march(array, start.astype(np.int64), stop.astype(np.int64), source, directions.reshape(rows, cols, 3),
+           near, step, count, total)
+    ray_length = np.linalg.norm(geometry.pixel_positions() - geometry.source, axis=-1)
     return (total * (step / focal) * ray_length).astype(np.float32)
+
+
+@numba.njit(cache=True, parallel=True, nogil=True)
+def _march(array, start, stop, source, directions, near, step, count, total):
+    """total[r, c] += the trilinear samples (float32, as ITK's) of ``array`` (k, j, i) within the
+    index box [start, stop) (i, j, k) at the points source + d directions[r, c] (index coordinates),
+    d = near + (n + 0.5) step, n < count, taken where the point is within the box's voxels' extent.
+    Row by row, plane by plane: neighbouring rays read neighbouring voxels."""
+    rows, cols = directions.shape[0], directions.shape[1]
+    for r in numba.prange(rows):
+        first = np.empty(cols, np.int64)
+        last = np.empty(cols, np.int64)
+        sums = np.zeros(cols)
+        for c in range(cols):  # the planes where the ray is inside the box along every axis (slabs)
+            first[c], last[c] = 0, count - 1
+            for a in range(3):
+                o, e = source[a] + near * directions[r, c, a], directions[r, c, a] * step
+                low, high = start[a] - 0.5 - o, stop[a] - 0.5 - o  # inside: low <= (n + 0.5) e < high
+                if e > 0.0:
+                    first[c] = max(first[c], int(math.ceil(low / e - 0.5)))
+                    last[c] = min(last[c], int(math.ceil(high / e - 0.5)) - 1)
+                elif e < 0.0:
+                    first[c] = max(first[c], int(math.floor(high / e - 0.5)) + 1)
+                    last[c] = min(last[c], int(math.floor(low / e - 0.5)))
+                elif not low <= 0.0 < high:
+                    first[c], last[c] = 1, 0
+            first[c], last[c] = max(first[c] - 1, 0), min(last[c] + 1, count - 1)  # guards against rounding
+        for n in range(first.min(), last.max() + 1):
+            d = near + (n + 0.5) * step
+            for c in range(cols):
+                if first[c] <= n <= last[c]:
+                    x = source[0] + d * directions[r, c, 0]
+                    y = source[1] + d * directions[r, c, 1]
+                    z = source[2] + d * directions[r, c, 2]
+                    if (start[0] - 0.5 <= x < stop[0] - 0.5 and start[1] - 0.5 <= y < stop[1] - 0.5
+                            and start[2] - 0.5 <= z < stop[2] - 0.5):
+                        sums[c] += np.float32(_trilinear(array, start, stop, x, y, z))
+        for c in range(cols):
+            total[r, c] += sums[c]
+
+
+@numba.njit(cache=True, inline="always")
+def _trilinear(array, start, stop, x, y, z):
+    """Trilinear interpolation of ``array`` (k, j, i) at index (i, j, k), each coordinate clamped to
+    the outermost voxel centres of the box [start, stop) (ITK's linear interpolator within half a
+    voxel of the edge)."""
+    x = min(max(x, start[0]), stop[0] - 1.0)
+    y = min(max(y, start[1]), stop[1] - 1.0)
+    z = min(max(z, start[2]), stop[2] - 1.0)
+    i, j, k = int(x), int(y), int(z)
+    fx, fy, fz = x - i, y - j, z - k
+    i1, j1, k1 = min(i + 1, stop[0] - 1), min(j + 1, stop[1] - 1), min(k + 1, stop[2] - 1)
+    c00 = array[k, j, i] * (1 - fx) + array[k, j, i1] * fx
+    c01 = array[k, j1, i] * (1 - fx) + array[k, j1, i1] * fx
+    c10 = array[k1, j, i] * (1 - fx) + array[k1, j, i1] * fx
+    c11 = array[k1, j1, i] * (1 - fx) + array[k1, j1, i1] * fx
+    return (c00 * (1 - fy) + c01 * fy) * (1 - fz) + (c10 * (1 - fy) + c11 * fy) * fz
 
 
 # --- fluoroscopy image formation ----------------------------------------------------------------
