@@ -771,7 +771,9 @@ def _similarity_kernel(drrs, smooth, derivative, row_starts, cols, fixed_gx, fix
     exceeds ``threshold2`` (GO), and for GC the sums of the DRR's gradient components, their squares
     and their products with the fixed gradient (``moving`` (K, 3)). Every pass runs along a contiguous
     row held in cache, so it vectorises (gathering filter taps at the mask pixels instead took twice as
-    long); rows without mask pixels are skipped. DRRs are shared out among the cores."""
+    long); rows without mask pixels are skipped, and each row is filtered only from its first to its
+    last mask pixel (the pass across rows within the filter's radius of them). DRRs are shared out
+    among the cores."""
     count, height, width = drrs.shape
     taps = smooth.shape[0]
     radius = taps // 2
@@ -793,29 +795,35 @@ def _similarity_kernel(drrs, smooth, derivative, row_starts, cols, fixed_gx, fix
         for r in range(height):
             if row_starts[r] == row_starts[r + 1]:
                 continue
-            smoothed[:] = 0.0
-            derived[:] = 0.0
-            smoothed_inner, derived_inner = smoothed[radius:radius + width], derived[radius:radius + width]
+            lo, hi = cols[row_starts[r]], cols[row_starts[r + 1] - 1]
+            first, stop = max(lo - radius, 0), min(hi + radius + 1, width)
+            # (loops over slices from 0: numba then knows the indices are not negative, and vectorises)
+            smoothed_part, derived_part = smoothed[radius + first:radius + stop], derived[radius + first:radius + stop]
+            smoothed_part[:] = 0.0
+            derived_part[:] = 0.0
             for t in range(taps):
-                line, ws, wd = drr[source_row[r + t]], smooth[t], derivative[t]
-                for c in range(width):
-                    smoothed_inner[c] += ws * line[c]
-                for c in range(width):
-                    derived_inner[c] += wd * line[c]
+                line, ws, wd = drr[source_row[r + t], first:stop], smooth[t], derivative[t]
+                for c in range(stop - first):
+                    smoothed_part[c] += ws * line[c]
+                for c in range(stop - first):
+                    derived_part[c] += wd * line[c]
             for p in range(radius):
                 left, right = radius - p - 1, radius + width + p  # padded column and the one it reflects
                 smoothed[left], derived[left] = smoothed[radius + p], derived[radius + p]
                 mirror = radius + width - p - 1
                 smoothed[right], derived[right] = smoothed[mirror], derived[mirror]
             # along the row: the derivative of the smoothed row (gx) and the smoothing of the derived one (gy)
-            gx[:] = 0.0
-            gy[:] = 0.0
+            span = hi + 1 - lo
+            gx_part, gy_part = gx[lo:hi + 1], gy[lo:hi + 1]
+            gx_part[:] = 0.0
+            gy_part[:] = 0.0
             for t in range(taps):
                 wd, ws = derivative[t], smooth[t]
-                for c in range(width):
-                    gx[c] += wd * smoothed[c + t]
-                for c in range(width):
-                    gy[c] += ws * derived[c + t]
+                smoothed_taps, derived_taps = smoothed[lo + t:lo + t + span], derived[lo + t:lo + t + span]
+                for c in range(span):
+                    gx_part[c] += wd * smoothed_taps[c]
+                for c in range(span):
+                    gy_part[c] += ws * derived_taps[c]
             for n in range(row_starts[r], row_starts[r + 1]):
                 x, y = gx[cols[n]], gy[cols[n]]
                 magnitude2 = x * x + y * y

@@ -214,13 +214,23 @@ def test_obstacles_measure_how_much_of_a_body_lies_inside_the_others(phantom):
     assert 0.7 < fraction[1] < 0.9, fraction
 
 
-def test_fused_gradient_orientation_equals_the_scipy_formula():
+def _disc_mask(shape):
+    """A disc inside the image (each row's mask pixels span part of it), with a few pixels at the borders."""
+    rows, cols = np.indices(shape)
+    mask = (rows - 20) ** 2 + (cols - 30) ** 2 < 12 ** 2
+    mask[5, :3] = mask[30, -2:] = True
+    return mask
+
+
+@pytest.mark.parametrize("masked", ["random", "disc"])
+def test_fused_gradient_orientation_equals_the_scipy_formula(masked):
     # GO written out with scipy's Gaussian-derivative filters (reflected borders) and numpy, on random
-    # DRRs, a random mask reaching the image border, and a moving-gradient threshold that removes some pixels
+    # DRRs, a mask reaching the image border (random, or a disc whose rows the kernel filters only in
+    # part), and a moving-gradient threshold that removes some pixels
     from scipy import ndimage
     rng = np.random.default_rng(3)
     drrs = ndimage.gaussian_filter(rng.random((7, 41, 57)), (0, 1.5, 1.5)).astype(np.float32)
-    mask = rng.random((41, 57)) > 0.6
+    mask = rng.random((41, 57)) > 0.6 if masked == "random" else _disc_mask((41, 57))
     fixed = rng.normal(size=(2, 41, 57))
     fixed /= np.hypot(*fixed)
     sigma = 1.7
