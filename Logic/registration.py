@@ -99,7 +99,7 @@ from pathlib import Path
 import numba
 import numpy as np
 import SimpleITK as sitk
-from scipy import ndimage
+from scipy import ndimage, signal
 
 from fracture_reduction.logic import io
 from fracture_reduction.logic.errors import InputError
@@ -665,7 +665,7 @@ def prepare_view(binned: np.ndarray, geometry: CArmGeometry, level: Level, setti
 
     def edges(image):  # soft tissue's smooth ramps (the body outline) are no bone edges
         if settings.highpass_mm:
-            image = image - ndimage.gaussian_filter(image, scale_px, truncate=3.0)
+            image = image - _wide_gaussian(image, scale_px)
         gx, gy = _gradients(image, sigma)
         return gx[roi], gy[roi]
 
@@ -696,6 +696,19 @@ def prepare_view(binned: np.ndarray, geometry: CArmGeometry, level: Level, setti
     view.gx, view.gy = gx / np.maximum(magnitude, 1e-12), gy / np.maximum(magnitude, 1e-12)
     view.magnitude = magnitude
     return view
+
+
+def _wide_gaussian(image: np.ndarray, sigma: float) -> np.ndarray:
+    """``ndimage.gaussian_filter(image, sigma, truncate=3.0)`` (2D, reflected borders) by overlap-add
+    FFT convolution of the same taps, row and column: its cost does not grow with sigma (the high-pass's
+    sigma is some 30 pixels at the finest level, where the direct filter took 65 ms a window and this
+    25 ms; the results agree to 1e-13 of the image's range)."""
+    radius = _radius(sigma)
+    taps = np.exp(-0.5 * (np.arange(-radius, radius + 1) / sigma) ** 2)
+    taps /= taps.sum()
+    padded = np.pad(image, radius, mode="symmetric")  # scipy's "reflect"
+    rows = signal.oaconvolve(padded, taps[None, :], mode="valid", axes=1)
+    return signal.oaconvolve(rows, taps[:, None], mode="valid", axes=0)
 
 
 def _intensity_scale(gx, gy, bx, by, region) -> float:
@@ -1245,9 +1258,10 @@ def _threads(count: int) -> ThreadPoolExecutor:
 def _concurrently(jobs: list) -> list:
     """The results of calling each of ``jobs`` (callables without arguments), in their order, run at
     once on as many threads as the process has cores for numba (``NUMBA_NUM_THREADS``). They must be
-    independent: each a search with its own seed and generator (:func:`optimise.cma_minimise`), or
-    one view's preparation. Their compiled loops run without the GIL, so one search's kernels fill the
-    cores while another's CMA-ES update runs in Python (measured: about 9% off a registration)."""
+    independent, writing nothing another reads: a search with its own seed and generator
+    (:func:`optimise.cma_minimise`), or one view's preparation, tissue cast or overlay. The compiled
+    loops run without the GIL, so one search's kernels fill the cores while another's CMA-ES update
+    runs in Python (benchmark notes, session 19: 11.05 -> 9.97 s a registration, the same results)."""
     count = min(len(jobs), numba.config.NUMBA_NUM_THREADS)
     if count <= 1:
         return [job() for job in jobs]
@@ -1544,9 +1558,11 @@ def register_files(labels_path, views, out_dir, plan_dir=None, ct_path=None, ove
     level = settings.levels[-1]
     bodies = {label: sample([label], level.sample_mm, label) for label in present}
     with io.atomic_directory(out_dir, overwrite) as folder:
-        for (name, image, _), geometry in zip(loaded, result.geometries):
-            _write_png(folder / f"overlay_{name}.png",
-                       overlay_image(image, geometry, bodies, result.poses, planned, level))
+        def write_overlay(name, image, geometry):
+            _write_png(folder / f"overlay_{name}.png", overlay_image(image, geometry, bodies, result.poses, planned,
+                                                                   level))
+        _concurrently([partial(write_overlay, name, image, geometry)
+                       for (name, image, _), geometry in zip(loaded, result.geometries)])
         record["overlays"] = [f"overlay_{name}.png" for name, _, _ in loaded]
         record["seconds"] = round(time.perf_counter() - started, 3)
         io.write_json(folder / "registration.json", record)

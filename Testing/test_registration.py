@@ -256,6 +256,14 @@ def test_fused_gradient_orientation_equals_the_scipy_formula(masked):
     np.testing.assert_allclose(reg.similarity(view, drrs, "go+gc"), 0.5 * (expected + np.array(expected_gc)), atol=1e-4)
 
 
+@pytest.mark.parametrize("shape, sigma", [((90, 70), 9.3), ((30, 25), 12.0)])  # the second: taps wider than it
+def test_wide_gaussian_equals_scipy_s_filter(shape, sigma):
+    from scipy import ndimage
+    image = np.random.default_rng(5).random(shape) * 10
+    np.testing.assert_allclose(reg._wide_gaussian(image, sigma), ndimage.gaussian_filter(image, sigma, truncate=3.0),
+                               rtol=0, atol=1e-12)
+
+
 def test_window_operations_equal_the_whole_images():
     # the masks, blurs and edges are made on a window around the bodies: the same pixels as on the detector
     rng = np.random.default_rng(0)
