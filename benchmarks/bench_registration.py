@@ -90,6 +90,45 @@ def run_case(folder: Path, settings: RegistrationSettings, names=("ap", "inlet")
 
 
 NOTES = """
+## Session 19: the same registrations, 13% faster
+
+Same kind of machine (AMD EPYC, Zen 3, 2 cores), its speed drifting by 10-15% within the day (session 18's
+code took 11.05, 11.78 and 10.50 s per registration in this session's three A/B runs). Nothing here changes
+a result: in every A/B all 40 cases gave bit-identical errors, so the accuracy above is session 18's.
+
+- **Independent searches run at once** on as many threads as numba has cores (`_concurrently`): each view's
+  geometry search, a body's searches by each similarity (8x: GC and GO; 2x, a small fragment: the two
+  searches), the views' preparation, tissue casts and overlays. The compiled loops release the GIL, so one
+  search's kernels fill the cores while another's CMA-ES update runs in Python. pycma seeded numpy's global
+  generator, so concurrent searches drew from one stream; each search now has its own
+  `RandomState(seed + 1)`, the stream pycma's seeding gave (tests: concurrent and sequential searches and
+  registrations are identical).
+- **`line_integrals` as a compiled ray march** (both cores; row by row and plane by plane, so neighbouring
+  rays read neighbouring voxels) instead of one SimpleITK resampling per plane: the same planes, support box
+  and ITK trilinear rule, and bit-identical DRRs on the cases tried; the tissue cast 0.30 -> 0.15 s a view.
+  `hu_to_attenuation` in place: 0.27 -> 0.05 s for a CT.
+- **The similarity kernel** filters each row only from its first to its last mask pixel (plus the filter's
+  radius across rows): 43-73% of the window's columns at the 2x level. Loops run over slices from 0, since
+  numba did not vectorise loops from a computed start (5x slower in the first try).
+- **The high-pass's 30-pixel Gaussian** (2x level) by overlap-add FFT of the same taps: 65 -> 25 ms a window.
+
+Interleaved A/B, all 40 cases in batches of 5, each batch in fresh processes, alternating which goes first:
+
+| A/B (session 18's end 7750ae7 against) | old wall s | new wall s | old / new CPU s |
+|---|---|---|---|
+| concurrent searches (563e44f) | 11.05 | 9.97 | 19.76 / 16.64 |
+| + ray march, hu in place, kernel rows (b6d6bcb) | 11.78 | 10.06 | 20.97 / 16.64 |
+| + FFT high-pass, overlays at once (98ab549) | 10.50 | **9.14** | 18.75 / 15.38 |
+
+New / old per case: 0.87 (median, the last run); the slowest case took 11.5 s, the 90th percentile 10.3 s.
+The table above is the bench re-run right after: 9.22 +- 1.05 s wall, and every error and geometry equal to
+session 18's run.
+
+**Measured and not kept:** numba's threads set to 1 inside the concurrent searches (no oversubscription):
+slower (11.9 against 11.2 s, 4 cases x 2); unsigned mask columns and a branch-free GO sum in the kernel: no
+faster. The splat is not limited by reading its samples (a quarter of them tiled four times: 12.3 against 13.0
+ms for 12 DRRs of 250 k samples), so it is the scattered writes: about 26 cycles a sample.
+
 ## Session 18: the C-arm's last level by gradient correlation, and searched to convergence
 
 Same kind of machine (AMD EPYC, Zen 3, 2 cores), slower today: session 17's code took 10.28 s per
