@@ -702,7 +702,7 @@ def _wide_gaussian(image: np.ndarray, sigma: float) -> np.ndarray:
     """``ndimage.gaussian_filter(image, sigma, truncate=3.0)`` (2D, reflected borders) by overlap-add
     FFT convolution of the same taps, row and column: its cost does not grow with sigma (the high-pass's
     sigma is some 30 pixels at the finest level, where the direct filter took 65 ms a window and this
-    25 ms; the results agree to 1e-13 of the image's range)."""
+    25 ms; the two agree to 1e-14 of the image's range)."""
     radius = _radius(sigma)
     taps = np.exp(-0.5 * (np.arange(-radius, radius + 1) / sigma) ** 2)
     taps /= taps.sum()

@@ -122,7 +122,10 @@ Interleaved A/B, all 40 cases in batches of 5, each batch in fresh processes, al
 
 New / old per case: 0.87 (median, the last run); the slowest case took 11.5 s, the 90th percentile 10.3 s.
 The table above is the bench re-run right after: 9.22 +- 1.05 s wall, and every error and geometry equal to
-session 18's run.
+session 18's run. The calibrated C-arm's bench (`registration_known_geometry.md`) re-run as well: 0.29 mm /
+0.23 deg (median 0.15 / 0.15; >= 50 mL 0.14 deg, < 50 mL 0.38), 100%, 6.52 +- 1.64 s wall (8.6 s in its last
+run, session 17's, which shared the machine). Six of its 40 cases differ from that run in the third decimal;
+session 18's code gives this session's values on them (checked on cases 6 and 10), so they changed before.
 
 **Measured and not kept:** numba's threads set to 1 inside the concurrent searches (no oversubscription):
 slower (11.9 against 11.2 s, 4 cases x 2); unsigned mask columns and a branch-free GO sum in the kernel: no
