@@ -449,12 +449,13 @@ def line_integrals(volume: sitk.Image, geometry: CArmGeometry, step_mm: float | 
     # source + (d / focal) (pixel - source), its source point plus d times a direction
     to_index = np.linalg.inv(to_physical)
     source = apply_transform(to_index, geometry.source[None])[0]
-    directions = (apply_transform(to_index, geometry.pixel_positions().reshape(-1, 3)) - source) / focal
+    pixels = geometry.pixel_positions()
+    directions = (apply_transform(to_index, pixels.reshape(-1, 3)) - source) / focal
     if array.dtype != np.float32:
         array = array.astype(np.float32)
     _march(array, start.astype(np.int64), stop.astype(np.int64), source, directions.reshape(rows, cols, 3),
            near, step, count, total)
-    ray_length = np.linalg.norm(geometry.pixel_positions() - geometry.source, axis=-1)
+    ray_length = np.linalg.norm(pixels - geometry.source, axis=-1)
     return (total * (step / focal) * ray_length).astype(np.float32)
 
 

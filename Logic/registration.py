@@ -553,8 +553,8 @@ class FixedView:
 
     @cached_property
     def taps(self) -> tuple[np.ndarray, np.ndarray]:
-        """:func:`_gaussian_taps` of ``sigma_px``: the similarity kernel's filters."""
-        return _gaussian_taps(self.sigma_px)
+        """:func:`_gaussian_taps` of ``sigma_px`` (float32): the similarity kernel's filters."""
+        return tuple(taps.astype(np.float32) for taps in _gaussian_taps(self.sigma_px))
 
     @cached_property
     def mask_row_starts(self) -> np.ndarray:
@@ -703,10 +703,8 @@ def _wide_gaussian(image: np.ndarray, sigma: float) -> np.ndarray:
     FFT convolution of the same taps, row and column: its cost does not grow with sigma (the high-pass's
     sigma is some 30 pixels at the finest level, where the direct filter took 65 ms a window and this
     25 ms; the two agree to 1e-14 of the image's range)."""
-    radius = _radius(sigma)
-    taps = np.exp(-0.5 * (np.arange(-radius, radius + 1) / sigma) ** 2)
-    taps /= taps.sum()
-    padded = np.pad(image, radius, mode="symmetric")  # scipy's "reflect"
+    taps = _gaussian_taps(sigma)[0]
+    padded = np.pad(image, len(taps) // 2, mode="symmetric")  # scipy's "reflect"
     rows = signal.oaconvolve(padded, taps[None, :], mode="valid", axes=1)
     return signal.oaconvolve(rows, taps[:, None], mode="valid", axes=0)
 
@@ -767,12 +765,12 @@ def _radius(sigma: float, truncate: float = 3.0) -> int:
 
 def _gaussian_taps(sigma: float, truncate: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
     """Correlation taps (2h + 1,) of a unit Gaussian and of its first derivative (as scipy's
-    ``gaussian_filter1d(..., truncate=3)``, radius h = :func:`_radius`)."""
+    ``gaussian_filter1d(..., truncate=3)``, radius h = :func:`_radius`), float64."""
     radius = _radius(sigma, truncate)
     x = np.arange(-radius, radius + 1, dtype=np.float64)
     phi = np.exp(-0.5 * x ** 2 / sigma ** 2)
     phi /= phi.sum()
-    return phi.astype(np.float32), (x / sigma ** 2 * phi).astype(np.float32)
+    return phi, x / sigma ** 2 * phi
 
 
 @numba.njit(cache=True, fastmath=True, parallel=True, nogil=True)
@@ -1073,10 +1071,17 @@ def _reference_views(sample: Sampler, pyramids, geometries, level: Level, settin
     left out of the masks; ``tissues``: each view's :class:`TissueDRR` as background, or None)."""
     body = [sample(reference, level.sample_mm)]
     hidden = [sample(moving, max(level.sample_mm, 3.0), weighted=False)] if moving else []
-    views = _concurrently([partial(prepare_view, pyramid[level.downsample], geometries[k], level, settings, body,
-                                   np.eye(4)[None], hidden=hidden, **_tissue_arguments(tissues, k, geometries[k], level))
-                           for k, pyramid in enumerate(pyramids)])
+    views = _prepare_views(pyramids, geometries, level, settings, tissues, body, np.eye(4)[None], hidden=hidden)
     return body, [_require(view, k, reference) for k, view in enumerate(views)]
+
+
+def _prepare_views(pyramids, geometries, level: Level, settings, tissues, moving, poses, still=(),
+                   hidden=()) -> list[FixedView | None]:
+    """:func:`prepare_view` of every view (``pyramids``: :func:`image_pyramid`) at ``level``, at once,
+    with its :class:`TissueDRR` (``tissues``, or None) as background."""
+    return _concurrently([partial(prepare_view, pyramid[level.downsample], geometries[k], level, settings, moving,
+                                  poses, still, hidden, **_tissue_arguments(tissues, k, geometries[k], level))
+                          for k, pyramid in enumerate(pyramids)])
 
 
 def _fit_tissue_scales(tissues, fixed_views) -> None:
@@ -1194,9 +1199,7 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
             seed = settings.seed + 1000 + 10 * number
             if number < settings.joint_levels:
                 with timer.stage(f"bodies jointly, {level.downsample}x"):
-                    fixed = _seen([prepare_view(pyramid[level.downsample], geometries[k], level, settings, bodies,
-                                                poses, still, **_tissue_arguments(tissues, k, geometries[k], level))
-                                   for k, pyramid in enumerate(pyramids)])
+                    fixed = _seen(_prepare_views(pyramids, geometries, level, settings, tissues, bodies, poses, still))
                     if not fixed:
                         continue
                     poses, after, before = solve_rigid(fixed, bodies, poses, level, settings, level.sigma_mm,
@@ -1208,10 +1211,8 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
                 for index in sorted(range(len(moving)), key=lambda i: -bodies[i].weights.sum()):
                     current = dict(zip(moving, poses))
                     others = _others(sample, reference, moving, current, moving[index], level.sample_mm)
-                    fixed = _seen(_concurrently([partial(
-                        prepare_view, pyramid[level.downsample], geometries[k], level, settings, [bodies[index]],
-                        poses[index][None], others, **_tissue_arguments(tissues, k, geometries[k], level))
-                        for k, pyramid in enumerate(pyramids)]))
+                    fixed = _seen(_prepare_views(pyramids, geometries, level, settings, tissues, [bodies[index]],
+                                                 poses[index][None], others))
                     if not fixed:  # outside every detector: left where it was, flagged below
                         continue
                     # the others as obstacles, from samples no finer than the obstacles' 2 mm grid
