@@ -47,7 +47,11 @@ saturated (``bone_competition``). Each coarse voxel of that geodesic takes the d
 fine voxels (``bone_fine_barriers``): a 1 mm joint gap, or the ridge where a dislocated pubis presses on
 the other, nearly vanishes in a 2 mm block mean, and the bones stage then gave pieces of one bone to
 its neighbour across a sacroiliac joint or the symphysis, the largest Hausdorff distances of the
-benchmark (session 13, benchmarks/results/segmentation.md). Then each broken bone's fragments are
+benchmark (session 13, benchmarks/results/segmentation.md). Where two cortices press together the
+wide window shows one clipped plateau, along which a front ran from one bone into a thin plate of the
+other; but their meeting shows as a thin sheet darker than both (about 600 HU between cortices of 1300),
+so the bones stage's local cost also grows with the :func:`valley_depth` (``bone_valley_hu``,
+``valley_scale_hu``; session 20). Then each broken bone's fragments are
 separated inside that bone alone, under the window that stops at the trabecular mean (``bones_first``,
 :func:`cmf_segment_array`).
 After the solve each label takes back the bone (by D1, partial-volume rule included) that it alone
@@ -652,6 +656,8 @@ class CMFParameters:
     bone_seed_release_mm: float = 3.0  # bones stage: a seed's front starts from the bone within this
     bone_competition: float = 0.5      # bones stage: a bone pays this x (1 - exp(-(T_n - T_min) / L))
     bone_fine_barriers: bool = True    # bones stage: a coarse voxel's geodesic cost is its dearest fine voxel's
+    bone_valley_hu: float = 300.0      # bones stage: the geodesic also pays for valleys deeper than this (0: off)
+    valley_scale_hu: float = 50.0      # ... exp((depth - bone_valley_hu) / this) more per mm (valley_depth)
     contest_margin_mm: float = np.inf  # a fragment competes where its T is within this of the nearest's
     max_edge: float = 8.0              # cap of the geodesic's exponent (local cost <= e^8)
     partial_volume_occupancy: float | None = 0.5  # bone fraction a surface voxel needs (None: off)
@@ -726,7 +732,7 @@ def _block_repeat(array: np.ndarray, factors, shape) -> np.ndarray:
 
 def seed_distances(ct: np.ndarray, spacing, seeds_kji: dict, probability: np.ndarray, model: IntensityModel,
                    params: CMFParameters, stop: float = np.inf, release_mm: float | None = None,
-                   fine: tuple | None = None) -> np.ndarray:
+                   fine: tuple | None = None, valley_hu: float = 0.0) -> np.ndarray:
     """Geodesic arrival times T_n (mm-equivalent) from each label's seeds, [label, z, y, x].
 
     The front moves within the bone-like voxels (``probability`` >= 0.1, one-voxel holes closed) with
@@ -741,9 +747,13 @@ def seed_distances(ct: np.ndarray, spacing, seeds_kji: dict, probability: np.nda
     click on its right innominate, 345 HU, reached one voxel within T < 80 mm at 1 mm, and the sacrum
     took the bone). ``fine`` = (CT, spacing, block factors): the CT of which
     ``ct`` is the block mean; each block's local cost is then its dearest fine voxel's, so that a gap or a
-    dense ridge thinner than a block stays a barrier. ``inf`` where the front does not reach (or beyond
-    ``stop``)."""
+    dense ridge thinner than a block stays a barrier. ``valley_hu`` > 0: the local cost is also
+    multiplied by ``exp((d - valley_hu) / valley_scale_hu)`` where the :func:`valley_depth` d (of the CT
+    up to the cortical mean + 2 SD) exceeds ``valley_hu``: the thin darker sheet where two cortices press
+    together, which the window's top hides. ``inf`` where the front does not reach (or beyond ``stop``)."""
     low = model.soft_tissue[1]
+    cortical = max(model.bone, key=lambda c: c[1])
+    valley = (cortical[1] + 2.0 * cortical[2], valley_hu) if valley_hu > 0 else None
     high = model.trabecular[1] + params.distance_window_sd * model.trabecular[2]
     starts = dict(seeds_kji)
     if release_mm is None:
@@ -755,10 +765,10 @@ def seed_distances(ct: np.ndarray, spacing, seeds_kji: dict, probability: np.nda
             ball = ball[(ct[tuple(ball.T)] <= high) & (probability[tuple(ball.T)] >= 0.1)]
             starts[label] = np.unique(np.concatenate([voxels, ball]), axis=0)
     if fine is None:
-        exponent = _cost_exponent(ct, spacing, low, high, params)
+        exponent = _cost_exponent(ct, spacing, low, high, params, valley)
     else:
         fine_ct, fine_spacing, factors = fine
-        exponent = _block_max(_cost_exponent(fine_ct, fine_spacing, low, high, params), factors)
+        exponent = _block_max(_cost_exponent(fine_ct, fine_spacing, low, high, params, valley), factors)
     domain = ndimage.binary_closing(probability >= 0.1, np.ones((3, 3, 3), bool), border_value=0)
     domain |= probability >= 0.1
     for voxels in seeds_kji.values():
@@ -767,11 +777,31 @@ def seed_distances(ct: np.ndarray, spacing, seeds_kji: dict, probability: np.nda
     return np.stack([geodesic_distance(speed, spacing, voxels, stop) for voxels in starts.values()])
 
 
-def _cost_exponent(ct: np.ndarray, spacing, low: float, high: float, params: CMFParameters) -> np.ndarray:
+def _cost_exponent(ct: np.ndarray, spacing, low: float, high: float, params: CMFParameters,
+                   valley: tuple | None = None) -> np.ndarray:
     """|grad I_w| / s_w of the geodesic's local cost exp(.), I_w = ``ct`` clipped to [low, high], capped at
-    ``max_edge``."""
+    ``max_edge``; with ``valley`` = (top HU, threshold HU) also + (d - threshold) / ``valley_scale_hu``
+    where the :func:`valley_depth` d of ``ct`` clipped to [low, top] exceeds the threshold."""
     gradient = gradient_magnitude(np.clip(ct, low, high), spacing, max(params.gradient_sigma_mm, 0.5 * max(spacing)))
-    return np.minimum(gradient / np.float32(params.distance_gradient_scale), np.float32(params.max_edge))
+    exponent = gradient / np.float32(params.distance_gradient_scale)
+    if valley is not None:
+        top, threshold = valley
+        depth = valley_depth(ct, spacing, low, top)
+        exponent += np.maximum(depth - np.float32(threshold), 0) / np.float32(params.valley_scale_hu)
+    return np.minimum(exponent, np.float32(params.max_edge))
+
+
+def valley_depth(ct: np.ndarray, spacing, low: float, high: float) -> np.ndarray:
+    """How far (HU) each voxel of ``ct`` (clipped to [low, high]) lies below its surroundings within about
+    1 mm: the grey closing minus the image (black top-hat, a box of 2 round(1 mm / h) + 1 voxels per axis).
+    High in a sheet thinner than the box and darker than both its sides - a joint space, or the
+    partial-volume valley where two cortices press together (about 600 HU between cortices of 1300 in the
+    simulator's contacts) - and near 0 inside trabecular bone (its 99th percentile ~330 HU there) and
+    along a plain edge."""
+    clipped = np.clip(ct, low, high).astype(np.float32)
+    size = [2 * max(1, int(round(1.0 / h))) + 1 for h in np.asarray(spacing, float)[::-1]]
+    # a flat box: the closing is separable, one 1D max / min pass per axis
+    return ndimage.minimum_filter(ndimage.maximum_filter(clipped, size), size) - clipped
 
 
 def seed_costs(arrival: np.ndarray, params: CMFParameters, competition: float = 0.0) -> np.ndarray:
@@ -839,7 +869,8 @@ def cmf_segment_array(ct: np.ndarray, spacing, seeds_kji: dict, model: Intensity
     bone_seeds = {bone: np.concatenate([seeds_kji[label] for label in labels]) for bone, labels in bones.items()}
     # the stages' seconds add up over the bones and the fragments solves
     bone_map, info = cmf_solve(ct, spacing, bone_seeds, model, params, timer, params.bone_seed_release_mm,
-                               params.bone_competition, params.bone_fine_barriers, probability)
+                               params.bone_competition, params.bone_fine_barriers, probability,
+                               params.bone_valley_hu)
     info = {"bones_" + k: v for k, v in info.items()}
     result = np.zeros(ct.shape, np.uint8)
     tissue = np.float32(model.soft_tissue[1])
@@ -864,11 +895,13 @@ def cmf_segment_array(ct: np.ndarray, spacing, seeds_kji: dict, model: Intensity
 
 def cmf_solve(ct: np.ndarray, spacing, seeds_kji: dict, model: IntensityModel, params: CMFParameters,
               timer: StageTimer | None = None, release_mm: float | None = None, competition: float = 0.0,
-              fine_barriers: bool = False, probability: np.ndarray | None = None) -> tuple:
+              fine_barriers: bool = False, probability: np.ndarray | None = None,
+              valley_hu: float = 0.0) -> tuple:
     """One N-label CMF solve of all ``seeds_kji`` labels at once (``release_mm``: see
     :func:`seed_distances`; ``competition``: see :func:`seed_costs`; ``fine_barriers``: the coarse
     geodesic takes each block's dearest fine local cost, see ``fine`` in :func:`seed_distances`;
-    ``probability``: :func:`data_probability` of ``ct``, if the caller has it).
+    ``probability``: :func:`data_probability` of ``ct``, if the caller has it; ``valley_hu``: see
+    :func:`seed_distances`).
 
     Coarse to fine. On a grid of about ``coarse_mm`` the geodesic distances are computed and the
     N-label problem is solved wherever labels compete: every fragment whose T is within
@@ -900,7 +933,8 @@ def cmf_solve(ct: np.ndarray, spacing, seeds_kji: dict, model: IntensityModel, p
         # thin gaps show, up to where D2 has saturated, for the costs
         arrival = seed_distances(coarse_ct, coarse_spacing, coarse_seeds, coarse_probability, model, params,
                                  release_mm=release_mm,
-                                 fine=(ct, spacing, factors) if two_levels and fine_barriers else None)
+                                 fine=(ct, spacing, factors) if two_levels and fine_barriers else None,
+                                 valley_hu=valley_hu)
         if two_levels and params.fine_geodesic:
             fine_costs = seed_costs(seed_distances(ct, spacing, seeds_kji, probability, model, params,
                                                    stop=4.0 * params.distance_scale_mm, release_mm=release_mm),

@@ -366,6 +366,44 @@ def test_a_gap_thinner_than_a_coarse_voxel_stays_a_barrier_with_fine_barriers():
     assert jump((ct, (1.0, 1.0, 1.0), factors)) > 2.5 * jump(None)
 
 
+def _pressed_cortices(valley_hu: float = 650.0):
+    """Two trabecular blocks (320 HU) with cortices (1300 HU, 2 voxels) pressed together: the merged ridge
+    holds one voxel of ``valley_hu`` where the two cortices meet; muscle (40 HU) around, 1 mm voxels."""
+    ct = np.full((20, 20, 44), 40.0, np.float32)
+    ct[2:18, 2:18, 2:42] = 1300.0
+    ct[4:16, 4:16, 4:20] = 320.0
+    ct[4:16, 4:16, 25:40] = 320.0
+    ct[2:18, 2:18, 22] = valley_hu
+    return ct
+
+
+def test_valley_depth_is_high_where_two_cortices_meet_and_nil_in_bone_and_along_an_edge():
+    ct = _pressed_cortices()
+    depth = seg.valley_depth(ct, (1.0, 1.0, 1.0), 40.0, 1400.0)
+    assert depth[10, 10, 22] == pytest.approx(1300.0 - 650.0)
+    assert depth[10, 10, 10] == 0 and depth[10, 10, 32] == 0  # trabecular interiors
+    assert depth[10, 10, 3] == 0 and depth[10, 10, 4] == 0  # the cortex / trabecular step
+    assert depth[10, 10, 1] == 0  # the bone surface
+
+
+def test_the_bones_geodesic_pays_for_the_valley_between_pressed_cortices():
+    """Under the wide window the merged ridge is one clipped plateau, so the valley where two cortices
+    meet is invisible; with ``valley_hu`` crossing it is dear, and a ridge with no valley stays cheap."""
+    model = seg.load_intensity_model()
+    far = (10, 10, 32)  # in the right block
+
+    def arrival(ct, valley_hu):
+        probability = seg.bone_probability(ct, model)
+        params = seg.CMFParameters()
+        return seg.seed_distances(ct, (1.0, 1.0, 1.0), {1: np.array([[10, 10, 8]])}, probability, model,
+                                  params, release_mm=3.0, valley_hu=valley_hu)[0][far]
+
+    valley, ridge = _pressed_cortices(), _pressed_cortices(1300.0)
+    assert arrival(valley, 300.0) > arrival(valley, 0.0) + 20.0
+    assert arrival(ridge, 300.0) == pytest.approx(arrival(ridge, 0.0))
+    assert arrival(valley, 0.0) == pytest.approx(arrival(ridge, 0.0), rel=0.05)
+
+
 def test_a_seed_on_dense_cortex_starts_its_front_from_the_bone_around_it():
     """Under the wide window a click on dense cortex would have to climb down into the trabecular bone;
     with ``release_mm`` its front starts from the bone under the window's top within that radius, so the

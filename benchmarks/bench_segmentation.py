@@ -49,6 +49,68 @@ REAL_CT_DIR = REPO.parent / "shared" / "data" / "pelvic-fracture-ct"
 
 # Hand-written notes of past runs, newest first; the report carries them below its table.
 NOTES = """
+## 2026-12-20, session 20: the valley where two cortices press together (bones stage); real CT 001's sacrum
+
+**The change.** Where two bones press together (a sacroiliac joint closed by a dislocation) the bones
+stage's wide window clips both cortices to one plateau, and a front ran along it from one bone into a
+thin plate of the other: in case_003 a plate of the sacrum touching fragment 22 went to 22 across a
+contact that the CT shows plainly, as a sheet of about 500-650 HU between cortices of 1200-1300. The
+bones stage's geodesic now also pays exp((d - 300) / 50) per mm where d, the valley depth (black top-hat
+of the CT clipped to [tissue, cortical mean + 2 SD], a 3-voxel box at 1 mm), exceeds 300 HU
+(`bone_valley_hu`, `valley_scale_hu`). Measured on case_003 and case_005: d's 99th percentile inside
+bone (deeper than 2 mm, away from contacts) is 320-340 HU, at contacts between bones the median is
+320-370 and the 90th percentile 720-760.
+
+Same 30 cases, same seeds, this machine (2 cores, numba target znver1), CMF:
+
+| | goal | session 14's code | valley 300 / 100 HU | **valley 300 / 50 HU (default)** |
+|---|---|---|---|---|
+| Dice, mean +- SD | >= 0.95 | 0.960 +- 0.051 | 0.961 +- 0.052 | **0.961 +- 0.053** |
+| Hausdorff (mm) | <= 2.0 | 8.66 +- 10.61 (median 4.24) | 8.07 +- 10.20 | **7.67 +- 9.74** (median 4.12) |
+| HD95 (mm) | | 1.88 | 1.83 | **1.79** |
+| fragments with HD <= 2 / <= 3 mm | | 15% / 30% | 16% | 16% / 34% |
+| fragments over 10 mm | | 32 | | 26 |
+| success | >= 99% | 97% | 97% | 97% (case_017, a same-bone swap) |
+
+By the kind of each fragment's worst error (the dev script that classifies the voxel setting the
+Hausdorff distance):
+
+| worst error | session 14's code: fragments, summed HD | valley 300 / 50 |
+|---|---|---|
+| swap across a sacroiliac joint | 25, 222 mm | **11, 74 mm** |
+| swap across the symphysis (left / right innominate) | 11, 237 mm | 11, 218 mm |
+| swap with a fragment of the same bone | 22, 329 mm | 24, 337 mm |
+| missed bone (truth bone, segmentation background) | 38, 245 mm | 37, 217 mm |
+| added bone | 36, 163 mm | 46, 205 mm |
+
+- Largest gains: case_014 fragment 11, 38.4 -> 1.7 mm; case_002 fragment 12, 14.9 -> 6.7 mm (Dice
+  0.938 -> 0.965); case_003 fragment 22, 11.4 -> 6.4 mm. Worse: case_003's sacrum, 6.6 -> 9.9 mm (12.7 at
+  the 100 HU scale).
+- The real CTs are unchanged to the third decimal: 0.930 mean, 0.769 min (0.953 / 0.792 with the
+  annotators' rim).
+- **What is left at the symphysis**: case_012's right pubic ramus (8.9 k voxels, 28 mm; 47.5 mm before)
+  and case_027's (3.5 k voxels, 27 mm; 34 mm before) go to the left innominate, which touches the ramus's tip over a small patch; the
+  right innominate's front has to run the ramus's whole length. There is no valley at that patch to
+  see. A prior that a bone does not cross the mid-sagittal plane (estimated from the two innominates'
+  first labelling) by more than ~10 mm would cut both; not built.
+- Time: no cost that shows. Interleaved A/B, one warm process per run, cases 0, 3, 12 and 17, two rounds:
+  27.2 / 25.5 s per case for session 14's code, 26.1 / 25.2 s with the valley term (CPU 38.4 / 36.6 and
+  36.7 / 36.0 s). The closing is done by separable 1D max / min filters; SimpleITK's grey closing had
+  added 2.4 s. Labels of cases 3 and 12 are identical under both closings.
+
+**This machine is slower.** numba compiles for znver1 here (znver3 in sessions 14-19): session 14's code
+takes 23.5-27.2 s per case in one warm process (means of cases 0, 3, 12, 17 in three runs) and 35.1 s
+wall in the bench run (with dev scripts beside it), against 18.4 s in session 14. The <= 20 s goal is not
+met on this machine.
+
+**Real CT 001's sacrum (Dice 0.769) is fatty marrow.** The largest missed piece is 82 k voxels, 28% of
+the sacrum, with HU median 63 (5th-95th percentile -52 to 312); one of the clicks lies at -107 HU. It
+borders the truth's background over 7.5 k voxels with no cortex between, where the bench's synthetic
+soft tissue is 0-60 HU, so no intensity separates them. A closing of the labels (2-6 mm) gains at most
+0.03; filling enclosed holes in 3D gains nothing (the pocket is open), and in 2D slices of all three
+orientations 0.04 (0.812), which would also fill the sacral canal. Its 23.8 k voxels of right innominate
+labelled sacrum are a sacroiliac swap the valley term did not change. Left as they are.
+
 ## 2026-12-19, session 14: what the Hausdorff goal needs, two levers that did not move it, one click that does
 
 No default changed; the table at the top is this session's re-run on a new machine. The atlas and the
