@@ -133,6 +133,10 @@ class IntensityModel:
     def trabecular(self) -> tuple:
         return min(self.bone, key=lambda c: c[1])
 
+    @property
+    def cortical(self) -> tuple:
+        return max(self.bone, key=lambda c: c[1])
+
     def to_json(self) -> dict:
         names = ("trabecular", "cortical")
         return {"format": "fracture-reduction bone intensity model", "version": 1,
@@ -682,7 +686,7 @@ class CMFParameters:
 def data_probability(ct: np.ndarray, model: IntensityModel, params: CMFParameters, table=None) -> np.ndarray:
     """P(bone) of every voxel as D1 uses it: the intensity model's, with the partial-volume rule at the
     bone surface (:func:`partial_volume_probability`, ``params.partial_volume_*``)."""
-    cortical = max(model.bone, key=lambda c: c[1])
+    cortical = model.cortical
     return partial_volume_probability(ct, bone_probability(ct, model, table), model.soft_tissue[1],
                                       params.partial_volume_occupancy,
                                       cortical[1] - params.partial_volume_cortex_sd * cortical[2])
@@ -752,8 +756,8 @@ def seed_distances(ct: np.ndarray, spacing, seeds_kji: dict, probability: np.nda
     up to the cortical mean + 2 SD) exceeds ``valley_hu``: the thin darker sheet where two cortices press
     together, which the window's top hides. ``inf`` where the front does not reach (or beyond ``stop``)."""
     low = model.soft_tissue[1]
-    cortical = max(model.bone, key=lambda c: c[1])
-    valley = (cortical[1] + 2.0 * cortical[2], valley_hu) if valley_hu > 0 else None
+    _, cortical_mean, cortical_sd = model.cortical
+    valley = (cortical_mean + 2.0 * cortical_sd, valley_hu) if valley_hu > 0 else None
     high = model.trabecular[1] + params.distance_window_sd * model.trabecular[2]
     starts = dict(seeds_kji)
     if release_mm is None:
