@@ -51,9 +51,12 @@ benchmark (session 13, benchmarks/results/segmentation.md). Where two cortices p
 wide window shows one clipped plateau, along which a front ran from one bone into a thin plate of the
 other; but their meeting shows as a thin sheet darker than both (about 600 HU between cortices of 1300),
 so the bones stage's local cost also grows with the :func:`valley_depth` (``bone_valley_hu``,
-``valley_scale_hu``; session 20). Then each broken bone's fragments are
-separated inside that bone alone, under the window that stops at the trabecular mean (``bones_first``,
-:func:`cmf_segment_array`).
+``valley_scale_hu``; session 20). At the symphysis a click next to the contact lets one innominate's
+front into the other's pubic ramus before that bone's own front arrives along it, so each innominate
+also pays for lying more than ``bone_midline_mm`` past the mid-sagittal plane, which is estimated from
+the pointwise labelling (:func:`midline_costs`; also when all labels are solved at once; session 21).
+Then each broken bone's fragments are separated inside that bone alone, under the window that stops at
+the trabecular mean (``bones_first``, :func:`cmf_segment_array`).
 After the solve each label takes back the bone (by D1, partial-volume rule included) that it alone
 reaches within ``reclaim_mm`` (6 mm; :func:`grow_rim`): the thin plates and tips (a wing of the ilium,
 a spine of a fragment) that the regulariser shaved off, which set the Hausdorff distance of most
@@ -88,6 +91,7 @@ Arrays are indexed [z, y, x]; ``spacing`` arguments are (x, y, z) mm as ``sitk.I
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 from dataclasses import dataclass, field
 
@@ -108,6 +112,7 @@ METHODS = ("cmf", "region-grow")
 AIR_HU = -500.0
 HU_RANGE = (-1024, 3071)
 BIG_COST = 1e3  # a label excluded at a voxel (its flow is unbounded, so its u goes to 0)
+LEFT_INNOMINATE, RIGHT_INNOMINATE = 2, 3  # bone_of PENGWIN labels 11-20 and 21-30
 
 
 # --- intensity model (D1) -----------------------------------------------------------------------
@@ -662,6 +667,8 @@ class CMFParameters:
     bone_fine_barriers: bool = True    # bones stage: a coarse voxel's geodesic cost is its dearest fine voxel's
     bone_valley_hu: float = 300.0      # bones stage: the geodesic also pays for valleys deeper than this (0: off)
     valley_scale_hu: float = 50.0      # ... exp((depth - bone_valley_hu) / this) more per mm (valley_depth)
+    bone_midline_mm: float = 5.0       # bones stage: an innominate may cross the mid-sagittal plane this far (0: off)
+    midline_ramp_mm: float = 10.0      # ... then pays more over this many mm (midline_costs)
     contest_margin_mm: float = np.inf  # a fragment competes where its T is within this of the nearest's
     max_edge: float = 8.0              # cap of the geodesic's exponent (local cost <= e^8)
     partial_volume_occupancy: float | None = 0.5  # bone fraction a surface voxel needs (None: off)
@@ -808,6 +815,45 @@ def valley_depth(ct: np.ndarray, spacing, low: float, high: float) -> np.ndarray
     return ndimage.minimum_filter(ndimage.maximum_filter(clipped, size), size) - clipped
 
 
+def midline_costs(labels: np.ndarray, spacing, left, right, margin_mm: float, ramp_mm: float,
+                  weight: float, trim_mm: float = 25.0) -> dict:
+    """Costs that keep the labels of two mirror bones (the innominates) on their sides of the mid-sagittal
+    plane: ``{label: [z, y, x] costs}`` for each label in ``left`` and in ``right`` (collections of label
+    values), or ``{}`` if ``labels`` holds none of one side.
+
+    The plane is the bisector of the two sides' centroids in ``labels`` (a labelling on a grid of
+    ``spacing`` (x, y, z) mm; for mirror-image bones the line between the centroids is the plane's
+    normal), estimated again from the voxels more than ``trim_mm`` from it on their own side until it
+    settles: a swap across the symphysis - the other innominate's front reaching a pubic ramus through
+    the contact patch first - tilts the plain bisector by up to 4 deg and shifts it by 4.5 mm, three
+    trimmed estimates by 0.4 deg and 0.4 mm (the benchmark's 30 cases). A label pays nothing up to
+    ``margin_mm`` beyond the plane on the other side, then up to ``weight`` over ``ramp_mm`` more.
+    Swapped pubic bone lies up to 45 mm past the plane; a hemipelvis pushed inwards crosses it by up to
+    19 mm in the benchmark."""
+    spacing = np.asarray(spacing, float)
+    sides = [np.argwhere(np.isin(labels, list(side))) * spacing[::-1] for side in (left, right)]
+    kept, normal, offset = sides, None, None
+    for _ in range(10):  # each estimate about halves the last one's error
+        if not len(kept[0]) or not len(kept[1]):
+            return {}
+        centroids = [points.mean(axis=0) for points in kept]
+        if np.allclose(centroids[0], centroids[1]):
+            return {}
+        last = (normal, offset)
+        normal = (centroids[0] - centroids[1]) / np.linalg.norm(centroids[0] - centroids[1])
+        offset = normal @ (centroids[0] + centroids[1]) / 2
+        if last[0] is not None and abs(offset - last[1]) < 0.05 and normal @ last[0] > np.cos(np.radians(0.05)):
+            break
+        kept = [sides[0][sides[0] @ normal - offset > trim_mm], sides[1][sides[1] @ normal - offset < -trim_mm]]
+    grid = np.ogrid[tuple(slice(0, n) for n in labels.shape)]
+    towards_left = sum((g * (h * c)).astype(np.float32) for g, h, c in zip(grid, spacing[::-1], normal))
+    towards_left = towards_left - np.float32(offset)  # mm from the plane
+    ramp = np.float32(weight / ramp_mm)
+    left_cost = np.clip((-towards_left - np.float32(margin_mm)) * ramp, 0, weight).astype(np.float32)
+    right_cost = np.clip((towards_left - np.float32(margin_mm)) * ramp, 0, weight).astype(np.float32)
+    return {**{label: left_cost for label in left}, **{label: right_cost for label in right}}
+
+
 def seed_costs(arrival: np.ndarray, params: CMFParameters, competition: float = 0.0) -> np.ndarray:
     """beta * D2n = beta * (1 - exp(-T_n / L)): ~0 near the seeds, beta far from them or unreachable.
 
@@ -867,14 +913,17 @@ def cmf_segment_array(ct: np.ndarray, spacing, seeds_kji: dict, model: Intensity
     timer = timer or StageTimer()
     bones = {}
     for label in seeds_kji:
-        bones.setdefault((int(label) - 1) // 10 + 1, []).append(label)
+        bones.setdefault(bone_of(label), []).append(label)
     if not params.bones_first or len(bones) < 2 or len(bones) == len(seeds_kji):
-        return cmf_solve(ct, spacing, seeds_kji, model, params, timer, probability=probability)
+        prior = _midline_prior(params, bones.get(LEFT_INNOMINATE, ()), bones.get(RIGHT_INNOMINATE, ()))
+        return cmf_solve(ct, spacing, seeds_kji, model, params, timer, probability=probability, prior=prior)
     bone_seeds = {bone: np.concatenate([seeds_kji[label] for label in labels]) for bone, labels in bones.items()}
     # the stages' seconds add up over the bones and the fragments solves
+    prior = _midline_prior(params, [LEFT_INNOMINATE] if LEFT_INNOMINATE in bones else (),
+                           [RIGHT_INNOMINATE] if RIGHT_INNOMINATE in bones else ())
     bone_map, info = cmf_solve(ct, spacing, bone_seeds, model, params, timer, params.bone_seed_release_mm,
                                params.bone_competition, params.bone_fine_barriers, probability,
-                               params.bone_valley_hu)
+                               params.bone_valley_hu, prior)
     info = {"bones_" + k: v for k, v in info.items()}
     result = np.zeros(ct.shape, np.uint8)
     tissue = np.float32(model.soft_tissue[1])
@@ -897,15 +946,31 @@ def cmf_segment_array(ct: np.ndarray, spacing, seeds_kji: dict, model: Intensity
     return result, info
 
 
+def bone_of(label) -> int:
+    """The bone (1 sacrum, 2 left innominate, 3 right innominate) of a PENGWIN fragment label."""
+    return (int(label) - 1) // 10 + 1
+
+
+def _midline_prior(params: CMFParameters, left, right):
+    """:func:`midline_costs` for ``cmf_solve``'s ``prior`` between the labels ``left`` and ``right`` of the
+    two innominates, at ``bone_midline_mm``; None if it is off or a side has no label."""
+    if params.bone_midline_mm <= 0 or not left or not right:
+        return None
+    # the most that any other label's geodesic terms can cost, so that crossing far loses to them
+    return functools.partial(midline_costs, left=list(left), right=list(right), margin_mm=params.bone_midline_mm,
+                             ramp_mm=params.midline_ramp_mm, weight=params.beta + params.bone_competition)
+
+
 def cmf_solve(ct: np.ndarray, spacing, seeds_kji: dict, model: IntensityModel, params: CMFParameters,
               timer: StageTimer | None = None, release_mm: float | None = None, competition: float = 0.0,
               fine_barriers: bool = False, probability: np.ndarray | None = None,
-              valley_hu: float = 0.0) -> tuple:
+              valley_hu: float = 0.0, prior=None) -> tuple:
     """One N-label CMF solve of all ``seeds_kji`` labels at once (``release_mm``: see
     :func:`seed_distances`; ``competition``: see :func:`seed_costs`; ``fine_barriers``: the coarse
     geodesic takes each block's dearest fine local cost, see ``fine`` in :func:`seed_distances`;
     ``probability``: :func:`data_probability` of ``ct``, if the caller has it; ``valley_hu``: see
-    :func:`seed_distances`).
+    :func:`seed_distances`; ``prior(labels, spacing) -> {label: costs}``: costs that labels pay on top,
+    given the pointwise labelling, e.g. :func:`midline_costs`).
 
     Coarse to fine. On a grid of about ``coarse_mm`` the geodesic distances are computed and the
     N-label problem is solved wherever labels compete: every fragment whose T is within
@@ -954,8 +1019,18 @@ def cmf_solve(ct: np.ndarray, spacing, seeds_kji: dict, model: IntensityModel, p
         _hard_seeds(costs, coarse_hard)
         # start from the pointwise labelling, ties (far from every seed) going to the nearest seed
         nearest = np.where(np.isfinite(arrival), arrival, 1e30)
-        initial = np.argmin(costs + np.concatenate([np.zeros_like(costs[:1]), 1e-3 * nearest / (nearest + 1e3)]),
-                            axis=0).astype(np.uint8)
+        tie_break = np.concatenate([np.zeros_like(costs[:1]), 1e-3 * nearest / (nearest + 1e3)])
+        initial = np.argmin(costs + tie_break, axis=0).astype(np.uint8)
+        if prior is not None:
+            for label, extra in prior(values[initial], coarse_spacing).items():
+                i = int(np.flatnonzero(values == label)[0])
+                costs[i] += extra
+                if two_levels and fine_costs is None:  # the fine level looks the coarse costs up
+                    distance_costs[i - 1] += extra
+                elif two_levels:
+                    fine_costs[i - 1] += _block_repeat(extra, factors, ct.shape)
+            _hard_seeds(costs, coarse_hard)
+            initial = np.argmin(costs + tie_break, axis=0).astype(np.uint8)  # a start nearer the solution
         box = np.ones((3, 3, 3), bool)
         candidates = np.empty(costs.shape, bool)
         candidates[0] = ndimage.binary_dilation(initial == 0, box)

@@ -480,3 +480,66 @@ def test_bones_first_keeps_each_bones_fragments_inside_that_bone(phantom):
     assert innominate.sum() >= 0.95 * np.sum(bones == 2)  # only the fracture gap may turn background
     assert {"bones_iterations", "bone_2_iterations"} <= set(info)
     assert metrics.evaluate(truth, box_image(labels, ct))["min_dice"] >= 0.9
+
+
+def test_midline_costs_find_the_mirror_plane_despite_a_swap_and_ramp_past_the_margin():
+    """Two mirror blocks about the plane x = 90 mm (anisotropic voxels), the left label also holding a
+    chunk of the right block 11-27 mm past the plane (a swap across the symphysis): the trimmed bisector
+    still finds the plane, so each label pays nothing on its side and within the margin, half the
+    weight half-way up the ramp, and the whole weight beyond it."""
+    spacing = (0.9, 1.0, 1.2)  # (x, y, z) mm
+    labels = np.zeros((20, 30, 200), np.uint8)
+    labels[:, :, 112:189] = 2  # x = 100.8-169.2 mm
+    labels[:, :, 12:89] = 3    # its mirror image about i = 100 (x = 90 mm)
+    labels[5:15, 10:20, 70:89] = 2  # the swapped chunk
+    costs = seg.midline_costs(labels, spacing, [2], [3], margin_mm=10.0, ramp_mm=10.0, weight=1.0)
+    x_mm = np.arange(200) * 0.9
+
+    def cost(label, x):
+        return costs[label][10, 15, int(np.argmin(np.abs(x_mm - x)))]
+
+    assert cost(2, 150) == 0 and cost(3, 30) == 0  # each on its own side
+    assert cost(2, 82) == 0 and cost(3, 98) == 0  # within the margin past the plane
+    assert cost(2, 90 - 15.3) == pytest.approx(0.53, abs=0.03)
+    assert cost(3, 90 + 15.3) == pytest.approx(0.53, abs=0.03)
+    assert cost(2, 50) == 1.0 and cost(3, 130) == 1.0
+    plain = (np.argwhere(labels == 2)[:, 2].mean() + np.argwhere(labels == 3)[:, 2].mean()) / 2 * 0.9
+    assert abs(plain - 90) > 1.0  # the swap biases the plain bisector: the trimming matters here
+    assert seg.midline_costs(np.where(labels == 3, 0, labels), spacing, [2], [3], 10.0, 10.0, 1.0) == {}
+
+
+def _innominates_bar():
+    """One long bone (cortex 1300 HU, trabecular 320, muscle 40 around, 1 mm voxels) standing for the two
+    innominates meeting at the mid-sagittal plane x = 75.5 mm with no barrier between them - a symphysis
+    pressed shut - the left one broken by a 3 mm gap at x = 125-127. Returns (ct, seeds): the right
+    innominate (21) clicked 65 mm from the plane, the left (11) 4.5 mm from it, as in the benchmark's
+    symphysis swaps."""
+    rng = np.random.default_rng(0)
+    ct = np.full((24, 24, 152), 40.0, np.float32)
+    ct[3:21, 3:21, 1:151] = 1300.0
+    ct[5:19, 5:19, 3:149] = 320.0
+    ct[:, :, 125:128] = 40.0
+    ct = ndimage.gaussian_filter(ct, 0.6) + rng.normal(0, 15, ct.shape).astype(np.float32)
+    seeds = {11: np.array([[12, 12, 80]]), 12: np.array([[12, 12, 140]]), 21: np.array([[12, 12, 10]])}
+    return ct, seeds
+
+
+@pytest.mark.parametrize("broken", [True, False], ids=["bones stage", "one solve"])
+def test_the_midline_prior_stops_an_innominate_taking_the_other_past_the_plane(broken):
+    """The left innominate's click lies near the plane, so its front reaches 30 mm into the right one
+    before the right's front does; with the prior (by default a 5 mm margin and a 10 mm ramp) the left
+    label stops within 16 mm of the plane and keeps its own side, on both paths (bones first, and all
+    labels at once)."""
+    ct, seeds = _innominates_bar()
+    if not broken:
+        seeds.pop(12)
+    model = seg.load_intensity_model()
+
+    def reach(params):
+        labels, _ = seg.cmf_segment_array(ct, (1.0, 1.0, 1.0), seeds, model, params)
+        return np.argwhere(labels == 11)[:, 2].min(), np.argwhere(labels == 21)[:, 2].max()
+
+    left_off, right_off = reach(seg.CMFParameters(bone_midline_mm=0.0))
+    assert left_off <= 50 and right_off <= 50  # the swap: 25+ mm of the right innominate labelled left
+    left_on, right_on = reach(seg.CMFParameters())
+    assert 60 <= left_on <= 75 and 60 <= right_on < 76
