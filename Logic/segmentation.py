@@ -1029,8 +1029,9 @@ def cmf_solve(ct: np.ndarray, spacing, seeds_kji: dict, model: IntensityModel, p
                     distance_costs[i - 1] += extra
                 elif two_levels:
                     fine_costs[i - 1] += _block_repeat(extra, factors, ct.shape)
+            # the start stays the labelling without the prior: started from the labelling with it, the
+            # solve stopped sooner and nearer that start (case_023's swap came back; session 21)
             _hard_seeds(costs, coarse_hard)
-            initial = np.argmin(costs + tie_break, axis=0).astype(np.uint8)  # a start nearer the solution
         box = np.ones((3, 3, 3), bool)
         candidates = np.empty(costs.shape, bool)
         candidates[0] = ndimage.binary_dilation(initial == 0, box)

@@ -49,6 +49,80 @@ REAL_CT_DIR = REPO.parent / "shared" / "data" / "pelvic-fracture-ct"
 
 # Hand-written notes of past runs, newest first; the report carries them below its table.
 NOTES = """
+## 2026-12-20, session 21: the midline prior (bones stage); what the same-bone swaps are
+
+**The change.** At the symphysis a click next to the contact lets one innominate's front into the other's
+pubic ramus before that bone's own front arrives along the ramus (case_012: the right innominate's click
+on the ramus's tip sits behind the tip's dense cortex, the left's front enters below it). Each innominate
+now pays for lying more than `bone_midline_mm` (5 mm) past the mid-sagittal plane, up to beta +
+bone_competition (1.0, the most the other labels' geodesic terms cost) over `midline_ramp_mm` (10 mm)
+more (`segmentation.midline_costs`). The plane is the bisector of the two innominates' centroids in the
+pointwise labelling of the bones stage, estimated again from the voxels more than 25 mm from it until it
+settles. Measured on the saved labels of session 20's run: the plain bisector is off by up to 3.8 deg /
+4.5 mm (case_023) against the truth's, the trimmed one by at most 0.4 deg / 0.4 mm over the 30 cases. The
+truth's innominates cross the trimmed plane by up to 19.4 mm (case_017: a hemipelvis pushed inwards;
+13.1, 11.1 and 10.8 mm in cases 016, 003, 008); the swapped pubic bone lay 0-45 mm past it (median 12-16).
+
+The margin, on the 9 cases with symphysis swaps or truth crossing the plane (3, 8, 12, 16, 17, 18, 19, 23,
+27), mean Hausdorff over their 39 fragments (session 20's code: 11.86 mm):
+
+| margin (ramp 10 mm) | mean HD | case_012 11 / 21 | case_023 11 / 21 | case_027 11 / 21 | case_017 21 | worse |
+|---|---|---|---|---|---|---|
+| off (session 20) | 11.86 | 28.2 / 14.2 | 59.4 / 36.7 | 11.0 / 26.6 | 18.2 | |
+| 15 mm | 10.80 | 24.9 / 11.6 | 33.2 / 29.7 | 9.4 / 22.6 | 16.8 | 017's 12: 38.5 -> 40.9 |
+| 10 mm (three trimmed estimates) | 10.32 | 20.3 / 11.4 | 33.2 / 23.6 | 9.2 / 15.8 | 8.8 | 017's 12: -> 47.4 |
+| **5 mm (default)** | **9.65** | 14.2 / 7.1 | 33.2 / 16.2 | 7.9 / 9.5 | 8.8 | 017's 12: -> 47.4 |
+| 0 mm | 9.16 | 3.6 / 4.7 | 33.2 / 13.6 | 6.0 / 4.5 | 13.3 | 017's 21 (the hemipelvis pushed inwards, Dice 0.954 -> 0.940), 016's 23 and 11 |
+
+0 mm cuts a pubis pushed over the other, which lateral-compression injuries do; 5 mm keeps it. Case_023's
+fragment 11 now owes its 33 mm to a separate island of its iliac wing that no label claims (`missed`, 9.4 k
+voxels, no seed in it), which the swap had hidden. Case_017's fragment 12 (38.5 -> 47.4 mm) is a same-bone
+swap that moves with the bones map.
+
+All 30 cases, the same seeds, this machine (2 cores, znver1), CMF; dev scripts ran beside the run:
+
+| | goal | session 20 | **midline prior (default)** |
+|---|---|---|---|
+| Dice, mean +- SD | >= 0.95 | 0.961 +- 0.053 | **0.962 +- 0.053** |
+| Hausdorff (mm) | <= 2.0 | 7.67 +- 9.74 (median 4.12) | **7.03 +- 8.52** (median 4.12) |
+| HD95 (mm) | | 1.79 | 1.80 |
+| fragments with HD <= 2 / <= 3 mm; over 10 mm | | 16% / 34%; 26 | 15% / 33%; 21 |
+| success | >= 99% | 97% | 97% (case_017, a same-bone swap) |
+| real CTs, mean; min | >= 0.93 | 0.930; 0.769 | 0.930; 0.769 (identical per fragment) |
+
+| worst error | session 20: fragments, summed HD | midline prior |
+|---|---|---|
+| swap across a sacroiliac joint | 11, 74 mm | 11, 74 mm |
+| swap across the symphysis | 11, 218 mm | **6, 44 mm** |
+| swap with a fragment of the same bone | 24, 337 mm | 24, 346 mm |
+| missed bone | 37, 217 mm | 41, 282 mm (case_023's island) |
+| added bone | 46, 205 mm | 46, 213 mm |
+
+Time: one warm process per run, cases 0, 3, 12 and 17, one round each: 24.2 s per case with the prior
+(CPU 35.4), 23.6 s without (33.7). Only case_012 pays visibly, 26.8 against 21.3 s: its coarse max-flow
+takes 8.7 s instead of 3.1, started from a labelling that the prior then changes. Starting it from the
+labelling with the prior instead brought that back to 2.9 s but the solve then stopped nearer its start:
+on all 30 cases the Hausdorff distance was 7.19 mm, not 7.03 (case_023's fragment 21 16.2 -> 32.3 mm, a
+symphysis swap again; case_001's 11 3.2 -> 14.0), so the start stays the labelling without the prior.
+That the result depends on the start says the coarse solve stops short of the optimum of its convex
+problem (300 iterations at most, or when the residual stops falling) - a lever for the next session.
+
+**The same-bone swaps, now the largest share (35% of the summed HD).** Solving each broken bone's
+fragments inside its true bone (a dev script, so that the bones stage plays no part) and comparing with
+the pointwise nearest-geodesic labelling:
+- case_004 (11 -> 12, 21.5 k voxels): the pointwise labelling swaps too. Both clicks sit at a contact patch
+  with no gap, 4-5 mm apart; each front crosses to the other's click for 10-17 mm-equivalent, and in the
+  swapped piece the two arrival times differ by 2.4 mm (medians 96.7 / 92.9 with fine barriers). The
+  regulariser then shrinks fragment 11 there to its click. Fine barriers or a competition term (0.5, 1.0)
+  in the fragments stage change little (20.0-21.5 k voxels swapped).
+- case_026 and case_018: the pointwise labelling is nearly right (178 and 659 coarse voxels swapped), the
+  solve swaps 5.3 k and 2.2 k voxels: the regulariser, where D2 has saturated. A competition term of 0.5
+  made case_017 far worse (5.6 k -> 48 k voxels), so it was not adopted.
+- case_016 and case_017: inside the true bone the fragments stage swaps little (78 and 5.6 k voxels); the
+  pipeline's 17 k and 60 k come with the bones map.
+A click near each end of such a contact patch (one round of corrective clicks) is what fixed these in
+session 14.
+
 ## 2026-12-20, session 20: the valley where two cortices press together (bones stage); real CT 001's sacrum
 
 **The change.** Where two bones press together (a sacroiliac joint closed by a dislocation) the bones
