@@ -115,6 +115,11 @@ BIG_COST = 1e3  # a label excluded at a voxel (its flow is unbounded, so its u g
 LEFT_INNOMINATE, RIGHT_INNOMINATE = 2, 3  # bone_of PENGWIN labels 11-20 and 21-30
 
 
+def bone_of(label) -> int:
+    """The bone (1 sacrum, 2 left innominate, 3 right innominate) of a PENGWIN fragment label."""
+    return (int(label) - 1) // 10 + 1
+
+
 # --- intensity model (D1) -----------------------------------------------------------------------
 
 @dataclass(frozen=True)
@@ -667,7 +672,7 @@ class CMFParameters:
     bone_fine_barriers: bool = True    # bones stage: a coarse voxel's geodesic cost is its dearest fine voxel's
     bone_valley_hu: float = 300.0      # bones stage: the geodesic also pays for valleys deeper than this (0: off)
     valley_scale_hu: float = 50.0      # ... exp((depth - bone_valley_hu) / this) more per mm (valley_depth)
-    bone_midline_mm: float = 5.0       # bones stage: an innominate may cross the mid-sagittal plane this far (0: off)
+    bone_midline_mm: float = 5.0       # an innominate may cross the mid-sagittal plane this far free (0: off)
     midline_ramp_mm: float = 10.0      # ... then pays more over this many mm (midline_costs)
     contest_margin_mm: float = np.inf  # a fragment competes where its T is within this of the nearest's
     max_edge: float = 8.0              # cap of the geodesic's exponent (local cost <= e^8)
@@ -944,11 +949,6 @@ def cmf_segment_array(ct: np.ndarray, spacing, seeds_kji: dict, model: Intensity
         result[box][inside] = fragments[inside]
         info.update({f"bone_{bone}_" + k: v for k, v in fragment_info.items()})
     return result, info
-
-
-def bone_of(label) -> int:
-    """The bone (1 sacrum, 2 left innominate, 3 right innominate) of a PENGWIN fragment label."""
-    return (int(label) - 1) // 10 + 1
 
 
 def _midline_prior(params: CMFParameters, left, right):
