@@ -105,7 +105,9 @@ labelling with the prior instead brought that back to 2.9 s but the solve then s
 on all 30 cases the Hausdorff distance was 7.19 mm, not 7.03 (case_023's fragment 21 16.2 -> 32.3 mm, a
 symphysis swap again; case_001's 11 3.2 -> 14.0), so the start stays the labelling without the prior.
 That the result depends on the start says the coarse solve stops short of the optimum of its convex
-problem (300 iterations at most, or when the residual stops falling) - a lever for the next session.
+problem (the bones stage's coarse solve stops at 70 iterations, its mean residual under 1e-4). A tighter
+tolerance (1e-5) barely moves it: on the 9 cases the mean Hausdorff distance goes 9.65 -> 9.60 mm, for
+about 30% more CPU (36 -> 46 s per case); not adopted.
 
 **The same-bone swaps, now the largest share (35% of the summed HD).** Solving each broken bone's
 fragments inside its true bone (a dev script, so that the bones stage plays no part) and comparing with
