@@ -103,6 +103,7 @@ from scipy import ndimage
 from . import io
 from .errors import InputError
 from .geometry import bounding_box, physical_to_continuous_index
+from .simulation.anatomy import FRAGMENT_BASE, LEFT_INNOMINATE, RIGHT_INNOMINATE
 from .timing import StageTimer
 
 log = logging.getLogger(__name__)
@@ -112,12 +113,18 @@ METHODS = ("cmf", "region-grow")
 AIR_HU = -500.0
 HU_RANGE = (-1024, 3071)
 BIG_COST = 1e3  # a label excluded at a voxel (its flow is unbounded, so its u goes to 0)
-LEFT_INNOMINATE, RIGHT_INNOMINATE = 2, 3  # bone_of PENGWIN labels 11-20 and 21-30
 
 
-def bone_of(label) -> int:
-    """The bone (1 sacrum, 2 left innominate, 3 right innominate) of a PENGWIN fragment label."""
+def _decade(label) -> int:
+    """The bones stage's label of a fragment label: its PENGWIN decade (1-10 -> 1, 11-20 -> 2, ...). Not
+    :func:`~fracture_reduction.logic.simulation.anatomy.bone_of_fragment`: segmentation takes labels up to
+    255, and groups those above 30 by their decade too."""
     return (int(label) - 1) // 10 + 1
+
+
+# the decades of the two innominates, whose labels the midline prior keeps apart
+LEFT_DECADE = _decade(FRAGMENT_BASE[LEFT_INNOMINATE])
+RIGHT_DECADE = _decade(FRAGMENT_BASE[RIGHT_INNOMINATE])
 
 
 # --- intensity model (D1) -----------------------------------------------------------------------
@@ -918,14 +925,13 @@ def cmf_segment_array(ct: np.ndarray, spacing, seeds_kji: dict, model: Intensity
     timer = timer or StageTimer()
     bones = {}
     for label in seeds_kji:
-        bones.setdefault(bone_of(label), []).append(label)
+        bones.setdefault(_decade(label), []).append(label)
     if not params.bones_first or len(bones) < 2 or len(bones) == len(seeds_kji):
-        prior = _midline_prior(params, bones.get(LEFT_INNOMINATE, ()), bones.get(RIGHT_INNOMINATE, ()))
-        return cmf_solve(ct, spacing, seeds_kji, model, params, timer, probability=probability, prior=prior)
+        return cmf_solve(ct, spacing, seeds_kji, model, params, timer, probability=probability,
+                         prior=_midline_prior(params, bones))
     bone_seeds = {bone: np.concatenate([seeds_kji[label] for label in labels]) for bone, labels in bones.items()}
     # the stages' seconds add up over the bones and the fragments solves
-    prior = _midline_prior(params, [LEFT_INNOMINATE] if LEFT_INNOMINATE in bones else (),
-                           [RIGHT_INNOMINATE] if RIGHT_INNOMINATE in bones else ())
+    prior = _midline_prior(params, {bone: [bone] for bone in bones})
     bone_map, info = cmf_solve(ct, spacing, bone_seeds, model, params, timer, params.bone_seed_release_mm,
                                params.bone_competition, params.bone_fine_barriers, probability,
                                params.bone_valley_hu, prior)
@@ -951,12 +957,14 @@ def cmf_segment_array(ct: np.ndarray, spacing, seeds_kji: dict, model: Intensity
     return result, info
 
 
-def _midline_prior(params: CMFParameters, left, right):
-    """:func:`midline_costs` for ``cmf_solve``'s ``prior`` between the labels ``left`` and ``right`` of the
-    two innominates, at ``bone_midline_mm``; None if it is off or a side has no label."""
+def _midline_prior(params: CMFParameters, labels_by_decade: dict):
+    """:func:`midline_costs` for ``cmf_solve``'s ``prior`` between the labels of the two innominates
+    (``labels_by_decade``: {decade: the solve's labels of that bone}), at ``bone_midline_mm``; None if it
+    is off or an innominate has no label."""
+    left, right = labels_by_decade.get(LEFT_DECADE, ()), labels_by_decade.get(RIGHT_DECADE, ())
     if params.bone_midline_mm <= 0 or not left or not right:
         return None
-    # the most that any other label's geodesic terms can cost, so that crossing far loses to them
+    # the most that the bones stage's geodesic terms can cost, so that crossing far loses to them
     return functools.partial(midline_costs, left=list(left), right=list(right), margin_mm=params.bone_midline_mm,
                              ramp_mm=params.midline_ramp_mm, weight=params.beta + params.bone_competition)
 
