@@ -382,60 +382,99 @@ def band_graph(band_flat: np.ndarray, domains: list[np.ndarray], shape, spacing,
     ``(1 - 2 u_i) / h`` to ``boundary`` (the exact anisotropic term alpha |u_i(x) - u_i(y)| / h, linear
     in u_i(x) since u_i(y) is 0 or 1); image borders are free (Neumann)."""
     spacing_zyx = np.asarray(spacing, float)[::-1]
-    strides = np.cumprod((1,) + tuple(shape[::-1][:-1]))[::-1]  # C-order strides of [z, y, x]
-    coordinates = np.unravel_index(band_flat, shape)
-    in_band = np.zeros(int(np.prod(shape)), bool)
-    in_band[band_flat] = True
-    known_flat = None if known is None else known.ravel()
-    nodes, labels, boundary, edge_blocks = [], [], [], []
-    offset = 0
-    for i, domain in enumerate(domains):
-        members = np.flatnonzero(domain)
-        flat = band_flat[members]
-        pull = np.zeros(len(members), np.float32)
-        for axis in range(3):
-            h = spacing_zyx[axis]
-            for sign in (1, -1):
-                if sign > 0:
-                    inside = coordinates[axis][members] < shape[axis] - 1
-                else:
-                    inside = coordinates[axis][members] > 0
-                neighbour = flat[inside] + sign * strides[axis]
-                position = np.minimum(np.searchsorted(flat, neighbour), len(flat) - 1)
-                linked = flat[position] == neighbour
-                if sign > 0:
-                    a = np.flatnonzero(inside)[linked]
-                    edge_blocks.append((a + offset, position[linked] + offset, np.full(len(a), 1.0 / h)))
-                if known_flat is not None:
-                    outside = np.flatnonzero(inside)[~linked]
-                    others = neighbour[~linked]
-                    value = np.where(in_band[others], 0.0, known_flat[others] == i)
-                    pull += np.bincount(outside, (1.0 - 2.0 * value) / h, len(pull)).astype(np.float32)
-        nodes.append(members)
-        labels.append(np.full(len(members), i, np.int32))
-        boundary.append(pull)
-        offset += len(members)
-    a = np.concatenate([e[0] for e in edge_blocks])
-    b = np.concatenate([e[1] for e in edge_blocks])
-    weight = np.concatenate([e[2] for e in edge_blocks]).astype(np.float32)
-    order = np.argsort(a, kind="stable")  # edges by tail: a node's flows sit together in memory
-    a, b, weight = a[order], b[order], weight[order]
-    edges = np.arange(len(a))
-    ends = np.concatenate([a, b])
-    by_node = np.argsort(ends, kind="stable")
-    node = np.concatenate(nodes)
-    by_voxel = np.argsort(node, kind="stable")
+    band_flat = np.ascontiguousarray(band_flat, np.int64)
+    known_flat = np.zeros(0, np.int64) if known is None else known.ravel()
+    node, label_index, tail, head, weight, boundary = _band_nodes_and_edges(
+        band_flat, np.ascontiguousarray(np.stack(domains), np.bool_), np.array(shape, np.int64), spacing_zyx,
+        known_flat, known is not None)
+    node_edge_start, node_edges, node_edge_sign = _incidence(tail, head, weight, len(node))
+    voxel_start, voxel_nodes, _ = _incidence(node, np.zeros(0, np.int64), np.ones(len(node), np.float32),
+                                             len(band_flat))
     # step below 2 / ||grad||^2 = 2 / (4 sum 1/h^2) (Yuan et al. use 0.11 at unit spacing)
     step = 0.33 / float(np.sum(1.0 / spacing_zyx ** 2))
-    return BandGraph(node, np.concatenate(labels), a.astype(np.int64), b.astype(np.int64), weight,
-                     _starts(ends, offset), np.concatenate([edges, edges])[by_node].astype(np.int64),
-                     np.concatenate([weight, -weight])[by_node], _starts(node, len(band_flat)),
-                     by_voxel.astype(np.int64), np.concatenate(boundary), len(band_flat), step)
+    return BandGraph(node, label_index, tail, head, weight, node_edge_start, node_edges, node_edge_sign,
+                     voxel_start, voxel_nodes, boundary, len(band_flat), step)
 
 
-def _starts(owners: np.ndarray, count: int) -> np.ndarray:
-    """CSR row starts (count + 1,) of entries sorted by ``owners`` (values in [0, count))."""
-    return np.concatenate([[0], np.cumsum(np.bincount(owners, minlength=count))]).astype(np.int64)
+@numba.njit(cache=True)
+def _band_nodes_and_edges(band_flat, domains, shape, spacing_zyx, known, has_known):
+    """The label-nodes (label by label, band order), their edges to the + face neighbour in their label's
+    domain (ordered by tail, then axis) and each node's boundary pull, as :func:`band_graph` describes."""
+    labels, band = domains.shape
+    total = 0
+    for i in range(labels):
+        for v in range(band):
+            total += domains[i, v]
+    node = np.empty(total, np.int64)
+    label_index = np.empty(total, np.int32)
+    boundary = np.zeros(total, np.float32)
+    tail = np.empty(3 * total, np.int64)
+    head = np.empty(3 * total, np.int64)
+    weight = np.empty(3 * total, np.float32)
+    strides = np.array([shape[1] * shape[2], shape[2], 1], np.int64)
+    in_band = np.zeros(shape[0] * shape[1] * shape[2], np.bool_)
+    for v in range(band):
+        in_band[band_flat[v]] = True
+    position = np.full(shape[0] * shape[1] * shape[2], -1, np.int64)  # label-node of a voxel in this domain
+    count, edges = 0, 0
+    for i in range(labels):
+        first = count
+        for v in range(band):
+            if domains[i, v]:
+                position[band_flat[v]] = count
+                node[count] = v
+                label_index[count] = i
+                count += 1
+        for n in range(first, count):
+            flat = band_flat[node[n]]
+            pull = np.float32(0.0)
+            for axis in range(3):
+                coordinate = (flat // strides[axis]) % shape[axis]
+                for sign in (1, -1):
+                    if (sign > 0 and coordinate == shape[axis] - 1) or (sign < 0 and coordinate == 0):
+                        continue
+                    neighbour = flat + sign * strides[axis]
+                    other = position[neighbour]
+                    if other >= 0:
+                        if sign > 0:
+                            tail[edges], head[edges] = n, other
+                            weight[edges] = np.float32(1.0 / spacing_zyx[axis])
+                            edges += 1
+                    elif has_known:
+                        value = 1.0 if not in_band[neighbour] and known[neighbour] == i else 0.0
+                        pull += np.float32((1.0 - 2.0 * value) / spacing_zyx[axis])
+            boundary[n] = pull
+        for n in range(first, count):
+            position[band_flat[node[n]]] = -1
+    return node, label_index, tail[:edges], head[:edges], weight[:edges], boundary
+
+
+@numba.njit(cache=True)
+def _incidence(first_end, second_end, weight, count):
+    """CSR rows (``count`` + 1 starts, entries, signs) of the items that each of ``count`` owners holds:
+    item e is held by ``first_end[e]`` with sign +weight[e] and, for the items of ``second_end``, by
+    ``second_end[e]`` with -weight[e]; in a row the first ends' items come first, each in item order."""
+    starts = np.zeros(count + 1, np.int64)
+    for owner in first_end:
+        starts[owner + 1] += 1
+    for owner in second_end:
+        starts[owner + 1] += 1
+    for j in range(count):
+        starts[j + 1] += starts[j]
+    cursor = starts[:-1].copy()
+    entries = np.empty(starts[count], np.int64)
+    signs = np.empty(starts[count], np.float32)
+    for e in range(first_end.shape[0]):
+        k = cursor[first_end[e]]
+        entries[k] = e
+        signs[k] = weight[e]
+        cursor[first_end[e]] += 1
+    for e in range(second_end.shape[0]):
+        k = cursor[second_end[e]]
+        entries[k] = e
+        signs[k] = -weight[e]
+        cursor[second_end[e]] += 1
+    return starts, entries, signs
 
 
 def continuous_max_flow(graph: BandGraph, costs: np.ndarray, alpha: np.ndarray, u0: np.ndarray | None = None,
@@ -655,9 +694,15 @@ def fill_cavities(labels: np.ndarray, values, spacing=None, closing_mm: float = 
             grid = np.indices(ball.shape) - np.array(radius)[:, None, None, None]
             ball = np.sum((grid / np.maximum(np.array(radius), 1)[:, None, None, None]) ** 2, axis=0) <= 1.0
             mask = ndimage.binary_closing(mask, ball) | mask
-        filled = ndimage.binary_fill_holes(mask)
-        region[filled & (region == 0)] = label
+        region[_enclosed(mask) & (region == 0)] = label
     return labels
+
+
+def _enclosed(mask: np.ndarray) -> np.ndarray:
+    """The voxels off ``mask`` that no face-connected path off it joins to the array's border: the holes
+    that ``ndimage.binary_fill_holes`` fills, from one labelling pass instead of its repeated dilations."""
+    pieces, _ = ndimage.label(np.pad(~mask, 1, constant_values=True))  # the padding joins the border's pieces
+    return (pieces != pieces[0, 0, 0])[1:-1, 1:-1, 1:-1] & ~mask
 
 
 # --- the CMF segmentation -----------------------------------------------------------------------

@@ -543,3 +543,53 @@ def test_the_midline_prior_stops_an_innominate_taking_the_other_past_the_plane(b
     assert left_off <= 50 and right_off <= 50  # the swap: 25+ mm of the right innominate labelled left
     left_on, right_on = reach(seg.CMFParameters())
     assert 60 <= left_on <= 75 and 60 <= right_on < 76
+
+
+def test_band_graph_links_face_neighbours_of_each_domain_and_pulls_towards_known_labels():
+    """The stacked graph against a count over every voxel's six faces: edges, the divergence's signs,
+    each voxel's label-nodes, and the boundary pull (1 - 2 u) / h of the known labels outside."""
+    rng = np.random.default_rng(3)
+    shape, spacing = (4, 5, 6), (0.8, 1.0, 1.5)  # (x, y, z) mm
+    h = np.array(spacing)[::-1]
+    band_flat = np.sort(rng.choice(np.prod(shape), 70, replace=False))
+    domains = [rng.random(len(band_flat)) < p for p in (0.8, 0.5, 0.3)]
+    known = rng.integers(0, 3, shape).astype(np.uint8)
+    graph = seg.band_graph(band_flat, domains, shape, spacing, known)
+
+    node_of = {(i, int(band_flat[v])): j for j, (i, v) in enumerate(zip(graph.label_index, graph.node))}
+    assert len(node_of) == sum(int(d.sum()) for d in domains)
+    expected_edges, expected_pull = set(), np.zeros(len(graph.node))
+    in_band = set(band_flat.tolist())
+    for (i, flat), j in node_of.items():
+        kji = np.array(np.unravel_index(flat, shape))
+        for axis in range(3):
+            for sign in (1, -1):
+                other = kji.copy()
+                other[axis] += sign
+                if not 0 <= other[axis] < shape[axis]:
+                    continue  # the image border is free
+                neighbour = int(np.ravel_multi_index(tuple(other), shape))
+                if (i, neighbour) in node_of:
+                    if sign > 0:
+                        expected_edges.add((j, node_of[i, neighbour], 1 / h[axis]))
+                else:
+                    u = 0.0 if neighbour in in_band else float(known.flat[neighbour] == i)
+                    expected_pull[j] += (1 - 2 * u) / h[axis]
+    edges = {(int(a), int(b), float(w)) for a, b, w in zip(graph.tail, graph.head, graph.weight)}
+    assert len(edges) == len(graph.tail) and len(edges) == len(expected_edges)
+    assert {(a, b) for a, b, _ in edges} == {(a, b) for a, b, _ in expected_edges}
+    assert np.allclose(sorted(w for *_, w in edges), sorted(w for *_, w in expected_edges))
+    assert np.allclose(graph.boundary, expected_pull, atol=1e-6)
+    assert np.all(np.diff(graph.tail) >= 0)  # ordered by tail
+
+    # div q through the node rows equals -grad^T q through the edge list
+    q = rng.normal(size=len(graph.tail)).astype(np.float32)
+    rows = [np.sum(graph.node_edge_sign[s:e] * q[graph.node_edges[s:e]])
+            for s, e in zip(graph.node_edge_start[:-1], graph.node_edge_start[1:])]
+    divergence = np.zeros(len(graph.node))
+    np.add.at(divergence, graph.tail, graph.weight * q)
+    np.add.at(divergence, graph.head, -graph.weight * q)
+    assert np.allclose(rows, divergence, atol=1e-5)
+    for v in range(len(band_flat)):
+        mine = graph.voxel_nodes[graph.voxel_start[v]:graph.voxel_start[v + 1]]
+        assert sorted(mine.tolist()) == sorted(np.flatnonzero(graph.node == v).tolist())
