@@ -764,8 +764,8 @@ def partial_volume_probability(ct: np.ndarray, probability: np.ndarray, tissue_h
     and the halo that blurring spreads around the cortex is not bone. Elsewhere ``probability`` is kept."""
     if not occupancy:
         return probability
-    brightest = ndimage.maximum_filter(ct, size=3)
-    halo = (ndimage.minimum_filter(ct, size=3) < tissue_hu + 50.0) & (brightest > cortex_hu)
+    brightest = box_extreme(ct, (1, 1, 1), maximum=True)
+    halo = (box_extreme(ct, (1, 1, 1), maximum=False) < tissue_hu + 50.0) & (brightest > cortex_hu)
     fraction = (ct - tissue_hu) / np.maximum(brightest - tissue_hu, 1.0)
     step = 1.0 / (1.0 + np.exp(-(np.clip(fraction, -1, 2) - occupancy) / 0.05))
     return np.where(halo, np.minimum(probability, step), probability).astype(np.float32)
@@ -867,9 +867,48 @@ def valley_depth(ct: np.ndarray, spacing, low: float, high: float) -> np.ndarray
     simulator's contacts) - and near 0 inside trabecular bone (its 99th percentile ~330 HU there) and
     along a plain edge."""
     clipped = np.clip(ct, low, high).astype(np.float32)
-    size = [2 * max(1, int(round(1.0 / h))) + 1 for h in np.asarray(spacing, float)[::-1]]
-    # a flat box: the closing is separable, one 1D max / min pass per axis
-    return ndimage.minimum_filter(ndimage.maximum_filter(clipped, size), size) - clipped
+    radius = [max(1, int(round(1.0 / h))) for h in np.asarray(spacing, float)[::-1]]
+    return box_extreme(box_extreme(clipped, radius, maximum=True), radius, maximum=False) - clipped
+
+
+def box_extreme(array: np.ndarray, radius_zyx, maximum: bool) -> np.ndarray:
+    """The largest (``maximum``) or smallest value of ``array`` [z, y, x] in the box of 2 r + 1 voxels per
+    axis around each voxel (``radius_zyx`` r), the box cut at the array's border: ``ndimage.maximum_filter``
+    / ``minimum_filter`` of that size (their default border mode, reflect, only repeats values inside
+    the box), as one compiled 1D pass per axis shared out among the cores."""
+    result = np.ascontiguousarray(array)
+    for axis, r in enumerate(radius_zyx):
+        if r > 0:
+            result = _axis_extreme(result, axis, int(r), bool(maximum))
+    return result.copy() if result is array else result
+
+
+@numba.njit(cache=True, parallel=True, fastmath=True)
+def _axis_extreme(array, axis, radius, maximum):
+    """Extreme of each window of 2 ``radius`` + 1 voxels along ``axis`` of a C-contiguous 3D ``array``:
+    the window's voxels are folded in one offset at a time, each fold a pass along x (contiguous)."""
+    nk, nj, ni = array.shape
+    out = array.copy()
+    for k in numba.prange(nk):
+        for offset in range(-radius, radius + 1):
+            if axis == 0 and 0 <= k + offset < nk:
+                for j in range(nj):
+                    _fold(out[k, j], array[k + offset, j], maximum)
+            elif axis == 1:
+                for j in range(max(0, -offset), min(nj, nj - offset)):
+                    _fold(out[k, j], array[k, j + offset], maximum)
+            elif axis == 2 and abs(offset) < ni:
+                for j in range(nj):
+                    _fold(out[k, j, max(0, -offset):ni - max(0, offset)], array[k, j, max(0, offset):ni - max(0, -offset)],
+                          maximum)
+    return out
+
+
+@numba.njit(cache=True, fastmath=True, inline="always")
+def _fold(target, values, maximum):
+    """target = max(target, values) (or min), elementwise, in place."""
+    for i in range(target.shape[0]):
+        target[i] = max(target[i], values[i]) if maximum else min(target[i], values[i])
 
 
 def midline_costs(labels: np.ndarray, spacing, left, right, margin_mm: float, ramp_mm: float,

@@ -593,3 +593,12 @@ def test_band_graph_links_face_neighbours_of_each_domain_and_pulls_towards_known
     for v in range(len(band_flat)):
         mine = graph.voxel_nodes[graph.voxel_start[v]:graph.voxel_start[v + 1]]
         assert sorted(mine.tolist()) == sorted(np.flatnonzero(graph.node == v).tolist())
+
+
+@pytest.mark.parametrize("radius", [(1, 1, 1), (2, 0, 3), (0, 4, 1)])
+def test_box_extreme_is_scipys_maximum_and_minimum_filter(radius):
+    """The compiled box filter against scipy's, on an array thinner than the box along one axis."""
+    values = np.random.default_rng(5).normal(size=(9, 3, 11)).astype(np.float32)
+    size = [2 * r + 1 for r in radius]
+    assert np.array_equal(seg.box_extreme(values, radius, maximum=True), ndimage.maximum_filter(values, size))
+    assert np.array_equal(seg.box_extreme(values, radius, maximum=False), ndimage.minimum_filter(values, size))
