@@ -771,24 +771,35 @@ def partial_volume_probability(ct: np.ndarray, probability: np.ndarray, tissue_h
     return np.where(halo, np.minimum(probability, step), probability).astype(np.float32)
 
 
-def _blocks(array: np.ndarray, factors) -> np.ndarray:
-    """View [z, fz, y, fy, x, fx] of blocks of ``factors`` voxels; the array padded by edge values to a multiple."""
-    pad = [(0, (-n) % f) for n, f in zip(array.shape, factors)]
-    padded = np.pad(array, pad, mode="edge")
-    shape = []
-    for n, f in zip(padded.shape, factors):
-        shape += [n // f, f]
-    return padded.reshape(shape)
-
-
 def _block_mean(array: np.ndarray, factors) -> np.ndarray:
-    """Mean over blocks of ``factors`` voxels (z, y, x)."""
-    return _blocks(array, factors).mean(axis=(1, 3, 5), dtype=np.float32)
+    """Mean (float32) over blocks of ``factors`` voxels (z, y, x); a block cut by the array's end is
+    filled up with copies of the last voxel, as if the array were padded by its edge values."""
+    return _block_reduce(np.ascontiguousarray(array), np.array(factors, np.int64), True).astype(np.float32)
 
 
 def _block_max(array: np.ndarray, factors) -> np.ndarray:
     """Largest value of each block of ``factors`` voxels (z, y, x)."""
-    return _blocks(array, factors).max(axis=(1, 3, 5))
+    return _block_reduce(np.ascontiguousarray(array), np.array(factors, np.int64), False).astype(array.dtype)
+
+
+@numba.njit(cache=True, parallel=True)
+def _block_reduce(array, factors, mean):
+    """Block means (float64 sums) or maxima of :func:`_block_mean` / :func:`_block_max`."""
+    nz, ny, nx = array.shape
+    fz, fy, fx = factors[0], factors[1], factors[2]
+    out = np.empty(((nz + fz - 1) // fz, (ny + fy - 1) // fy, (nx + fx - 1) // fx))
+    for k in numba.prange(out.shape[0]):
+        for j in range(out.shape[1]):
+            for i in range(out.shape[2]):
+                total, largest = 0.0, -np.inf
+                for a in range(k * fz, k * fz + fz):
+                    for b in range(j * fy, j * fy + fy):
+                        for c in range(i * fx, i * fx + fx):
+                            value = array[min(a, nz - 1), min(b, ny - 1), min(c, nx - 1)]
+                            total += value
+                            largest = max(largest, value)
+                out[k, j, i] = total / (fz * fy * fx) if mean else largest
+    return out
 
 
 def _block_repeat(array: np.ndarray, factors, shape) -> np.ndarray:
