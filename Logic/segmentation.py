@@ -318,10 +318,22 @@ def _image(array: np.ndarray, spacing) -> sitk.Image:
 
 
 def gradient_magnitude(array: np.ndarray, spacing, sigma_mm: float = 1.0) -> np.ndarray:
-    """|grad I| in HU/mm of ``array`` [z, y, x] (spacing (x, y, z) mm) smoothed by a Gaussian of
-    ``sigma_mm`` (recursive Gaussian derivatives, in physical units)."""
-    image = _image(np.asarray(array, np.float32), spacing)
-    return sitk.GetArrayFromImage(sitk.GradientMagnitudeRecursiveGaussian(image, float(sigma_mm)))
+    """|grad I| in HU/mm (float32) of ``array`` [z, y, x] (spacing (x, y, z) mm) smoothed by a Gaussian of
+    ``sigma_mm``: each axis' Gaussian derivative over its spacing, scaled so that a ramp's slope comes out
+    exact (a sampled derivative kernel of a sigma near one voxel answers a ramp about 1% short)."""
+    spacing_zyx = np.asarray(spacing, float)[::-1]
+    values = np.asarray(array, np.float32)
+    total = np.zeros(values.shape, np.float32)
+    for axis, h in enumerate(spacing_zyx):
+        sigma = sigma_mm / spacing_zyx
+        radius = int(4.0 * sigma[axis] + 0.5)  # scipy's kernel radius at truncate = 4
+        slope = ndimage.gaussian_filter1d(np.arange(2.0 * radius + 1), sigma[axis], order=1)[radius]
+        order = [0, 0, 0]
+        order[axis] = 1
+        # scipy's separable filters cost two thirds of ITK's recursive Gaussian derivatives here
+        derivative = ndimage.gaussian_filter(values, sigma, order=order, output=np.float32)
+        total += (derivative / np.float32(h * slope)) ** 2
+    return np.sqrt(total)
 
 
 def edge_weight(gradient: np.ndarray, scale_hu_per_mm: float) -> np.ndarray:

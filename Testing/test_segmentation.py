@@ -602,3 +602,11 @@ def test_box_extreme_is_scipys_maximum_and_minimum_filter(radius):
     size = [2 * r + 1 for r in radius]
     assert np.array_equal(seg.box_extreme(values, radius, maximum=True), ndimage.maximum_filter(values, size))
     assert np.array_equal(seg.box_extreme(values, radius, maximum=False), ndimage.minimum_filter(values, size))
+
+
+def test_gradient_magnitude_is_a_ramps_slope_in_hu_per_mm_on_an_anisotropic_grid():
+    spacing = (0.8, 1.1, 1.6)  # (x, y, z) mm
+    z, y, x = np.meshgrid(*[np.arange(n) * h for n, h in zip((24, 30, 36), spacing[::-1])], indexing="ij")
+    ramp = (3.0 * x - 4.0 * y + 12.0 * z).astype(np.float32)  # HU, slope 13 HU/mm
+    inner = seg.gradient_magnitude(ramp, spacing, sigma_mm=1.0)[8:-8, 8:-8, 8:-8]
+    assert np.allclose(inner, 13.0, rtol=1e-4)
