@@ -322,10 +322,10 @@ def gradient_magnitude(array: np.ndarray, spacing, sigma_mm: float = 1.0) -> np.
     ``sigma_mm``: each axis' Gaussian derivative over its spacing, scaled so that a ramp's slope comes out
     exact (a sampled derivative kernel of a sigma near one voxel answers a ramp about 1% short)."""
     spacing_zyx = np.asarray(spacing, float)[::-1]
+    sigma = sigma_mm / spacing_zyx  # voxels
     values = np.asarray(array, np.float32)
     total = np.zeros(values.shape, np.float32)
     for axis, h in enumerate(spacing_zyx):
-        sigma = sigma_mm / spacing_zyx
         radius = int(4.0 * sigma[axis] + 0.5)  # scipy's kernel radius at truncate = 4
         slope = ndimage.gaussian_filter1d(np.arange(2.0 * radius + 1), sigma[axis], order=1)[radius]
         order = [0, 0, 0]
@@ -921,9 +921,9 @@ def _axis_extreme(array, axis, radius, maximum):
                 for j in range(max(0, -offset), min(nj, nj - offset)):
                     _fold(out[k, j], array[k, j + offset], maximum)
             elif axis == 2 and abs(offset) < ni:
+                lo, hi = max(0, -offset), ni - max(0, offset)  # x where x + offset is inside
                 for j in range(nj):
-                    _fold(out[k, j, max(0, -offset):ni - max(0, offset)], array[k, j, max(0, offset):ni - max(0, -offset)],
-                          maximum)
+                    _fold(out[k, j, lo:hi], array[k, j, lo + offset:hi + offset], maximum)
     return out
 
 

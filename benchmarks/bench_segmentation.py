@@ -49,6 +49,37 @@ REAL_CT_DIR = REPO.parent / "shared" / "data" / "pelvic-fracture-ct"
 
 # Hand-written notes of past runs, newest first; the report carries them below its table.
 NOTES = """
+## 2026-12-20, session 22: the same segmentation in two thirds of the time
+
+Profiled (pyinstrument, line_profiler) on case_003, one warm process: 23.5 s, of which the max-flow
+iterations 6.3, ITK's recursive Gaussian gradient magnitude 4.3 (four calls), building the band graphs
+3.4 (numpy searchsorted and argsort), scipy's 3 x 3 x 3 maximum / minimum filters 1.9, block means 0.8 and
+binary_fill_holes 1.3. Changed, each checked on its own:
+
+| change | how checked |
+|---|---|
+| band graph: nodes, edges, boundary pull and CSR rows by compiled loops (numba) | every array identical to the old builder's on random bands; labels of cases 0, 3, 12, 17 voxel-identical |
+| enclosed cavities from one labelling of the background instead of binary_fill_holes | identical on random masks; labels identical |
+| box maximum / minimum (partial-volume rule, valley depth) as compiled passes per axis (`box_extreme`) | identical to scipy's filters; labels identical |
+| block means and maxima of the coarse grid by one compiled pass | maxima identical; means within 6e-5 HU (float64 sums instead of float32); labels identical |
+| Gaussian gradient magnitude from scipy's separable derivatives, scaled to a ramp's exact slope, instead of ITK's recursive Gaussian (1.4 s against 2.1 s on a case's region) | 16-373 voxels differ per case; all 30 cases below |
+
+Fusing the max-flow kernel's source-flow, multiplier and next-step loops into one pass over voxels gave
+no gain that showed (8.4 / 9.2 s median of six runs of a case's four solves), so it was left as it was;
+the iterations (6.2 s of case_003's 16.1) are now the largest part.
+
+| | e523ac4 (session 21) | **now** |
+|---|---|---|
+| time per case, one warm process, cases 0, 3, 12, 17, interleaved A/B: wall (CPU) s | 23.1 (33.1) | **15.8 (23.1)** |
+| time per case, bench run, 30 cases: mean wall (CPU) s | 30.0 (38.1), dev scripts beside it | 21.6 (31.5); 20.6 without case_000, which paid 30 s of numba compiling |
+| Dice, mean +- SD | 0.962 +- 0.053 | 0.962 +- 0.053 |
+| Hausdorff (mm) | 7.03 +- 8.52 | 7.01 +- 8.51 |
+| success | 97% | 97% |
+| real CTs, mean; min | 0.930; 0.769 | 0.931; 0.770 |
+
+The machine is shared and noisy (up to 25% steal time): the same code measured 22.3-29.6 s per case in
+runs an hour apart, so only interleaved A/B runs in one process compare code.
+
 ## 2026-12-20, session 21: the midline prior (bones stage); what the same-bone swaps are
 
 **The change.** At the symphysis a click next to the contact lets one innominate's front into the other's
