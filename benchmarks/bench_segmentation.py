@@ -920,8 +920,10 @@ def table(records: list[dict], methods: list[str]) -> str:
     row("time per case, simulated: wall (CPU) s", "1.4 min", "", "<= 20 s",
         lambda m: f"{np.mean([r['wall_s'] for r in pick(m, False)]):.1f} ({np.mean([r['cpu_s'] for r in pick(m, False)]):.1f})"
         if pick(m, False) else "-")
-    row("... CPU s per case, simulated: median; max", "", "", "",
-        lambda m: f"{np.median([r['cpu_s'] for r in pick(m, False)]):.1f}; {np.max([r['cpu_s'] for r in pick(m, False)]):.1f}"
+    # the median is what a warm process takes: the first case of a run pays numba's compiling when the code changed
+    row("... wall s per case, simulated: median; CPU s: median; max", "", "", "",
+        lambda m: f"{np.median([r['wall_s'] for r in pick(m, False)]):.1f}; "
+                  f"{np.median([r['cpu_s'] for r in pick(m, False)]):.1f}; {np.max([r['cpu_s'] for r in pick(m, False)]):.1f}"
         if pick(m, False) else "-")
     for category in CATEGORIES:
         def in_category(m, c=category):
