@@ -31,7 +31,7 @@ def _setup_segment(parser):
                              "annotations count it (default 0: voxels at least half bone)")
     parser.add_argument("--reclaim", type=float, default=None, metavar="MM",
                         help="CMF: each fragment takes back the bone it alone reaches within MM, the thin plates "
-                             "and tips the regulariser shaves off (default 6; 0: off)")
+                             "and tips the regulariser shaves off (default 30; 0: off)")
     _add_common_output(parser, "label map")
 
 

@@ -80,6 +80,28 @@ the iterations (6.2 s of case_003's 16.1) are now the largest part.
 The machine is shared and noisy (up to 25% steal time): the same code measured 22.3-29.6 s per case in
 runs an hour apart, so only interleaved A/B runs in one process compare code.
 
+**The reclaim's reach, 6 -> 30 mm.** A fragment's largest missed pieces were strips of thin plate (case_023's
+fragment 11: 1.1 k voxels, P(bone) 1, up to 3.2 mm deep, reaching 33 mm from the label, joined to it over
+19 voxel faces): the coarse grid lost the neck, and the reclaim took back only its first 6 mm. Each label
+now takes back the D1 bone it alone reaches within 30 mm (a piece that two labels reach stays background,
+as before). Full runs, the same code otherwise (the 30 mm run had the test suite beside its first half):
+
+| | reclaim 6 mm | **30 mm (default)** |
+|---|---|---|
+| Dice, mean +- SD | 0.962 +- 0.053 | 0.962 +- 0.053 |
+| Hausdorff (mm), mean; median | 7.01 +- 8.51; 4.1 | **6.50 +- 7.76**; 4.3 |
+| HD95 (mm) | 1.80 | 1.78 |
+| success | 97% | 97% |
+| real CTs, mean; min | 0.931; 0.770 | **0.938; 0.812** (real 001's sacrum 0.770 -> 0.812) |
+| ... with the annotators' rim | 0.954; 0.793 | 0.959; 0.825 |
+| reclaim stage, s per case | 0.49 | 0.90 |
+
+The gains are large and few (case_013's fragment 23 16.6 -> 2.2 mm, case_010's 21 16.3 -> 4.0, case_020's
+11 20.5 -> 7.5, case_023's 11 33.2 -> 18.8, real 002's 11 14.9 -> 2.9); the losses small and more
+spread (31 of 158 fragments worse by more than 0.5 mm, at most 4.1 mm: bone the truth gives another
+fragment or none, now taken further; 35 better), so the median moves 4.1 -> 4.3 mm. A reach between
+the two was not measured.
+
 ## 2026-12-20, session 21: the midline prior (bones stage); what the same-bone swaps are
 
 **The change.** At the symphysis a click next to the contact lets one innominate's front into the other's
