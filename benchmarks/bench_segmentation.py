@@ -100,7 +100,8 @@ The gains are large and few (case_013's fragment 23 16.6 -> 2.2 mm, case_010's 2
 11 20.5 -> 7.5, case_023's 11 33.2 -> 18.8, real 002's 11 14.9 -> 2.9); the losses small and more
 spread (31 of 158 fragments worse by more than 0.5 mm, at most 4.1 mm: bone the truth gives another
 fragment or none, now taken further; 35 better), so the median moves 4.1 -> 4.3 mm. A reach between
-the two was not measured.
+the two was not measured. Timed again with the 30 mm reach (interleaved A/B against e523ac4, cases 0, 3,
+12, 17, one warm process): 15.9 s per case (CPU 23.1) against 23.4 (33.6).
 
 ## 2026-12-20, session 21: the midline prior (bones stage); what the same-bone swaps are
 
