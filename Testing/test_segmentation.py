@@ -143,23 +143,23 @@ def test_grow_rim_takes_a_free_surface_rim_but_not_a_gap_between_labels():
 def test_reclaim_gives_back_a_thin_plate_the_regulariser_shaved_off(phantom):
     ct, truth, seeds = phantom
     array, labels = sitk.GetArrayFromImage(ct).astype(np.float32), sitk.GetArrayFromImage(truth).copy()
-    # a plate of bone 2 voxels (2.4 mm) thick standing 8 mm out of fragment 11's free face
+    # a plate of bone 2 voxels (2.4 mm) thick standing 20 mm out of fragment 11's free face
     face = np.flatnonzero(labels[20, :, 15] == 11).min()
     plate = np.zeros(labels.shape, bool)
-    plate[19:21, face - 8:face, 13:17] = True
+    plate[19:21, face - 20:face, 13:17] = True
     array[plate], labels[plate] = 700.0, 11
     ct_plate, truth_plate = sitk.GetImageFromArray(array), sitk.GetImageFromArray(labels)
     ct_plate.CopyInformation(ct)
     truth_plate.CopyInformation(truth)
     scores = {}
-    for reclaim in (0.0, 6.0):
-        result = seg.segment(ct_plate, seeds, "cmf", reclaim_mm=reclaim)
+    for reclaim in (0.0, 6.0, None):  # None: the default reach (30 mm)
+        result = seg.segment(ct_plate, seeds, "cmf", **({} if reclaim is None else {"reclaim_mm": reclaim}))
         kept = np.mean(sitk.GetArrayFromImage(result.labels)[plate] == 11)
         scores[reclaim] = kept, metrics.evaluate(truth_plate, result.labels)["fragments"]
-    assert scores[0.0][0] < 0.5 and scores[6.0][0] > 0.9
-    assert scores[6.0][1][11]["hausdorff_mm"] < scores[0.0][1][11]["hausdorff_mm"] - 3.0
+    assert scores[0.0][0] < 0.2 and 0.2 < scores[6.0][0] < 0.6 and scores[None][0] > 0.95
+    assert scores[None][1][11]["hausdorff_mm"] < scores[6.0][1][11]["hausdorff_mm"] - 5.0
     for label in (1, 11, 12):  # the other surfaces barely move
-        assert scores[6.0][1][label]["dice"] > scores[0.0][1][label]["dice"] - 0.01
+        assert scores[None][1][label]["dice"] > scores[0.0][1][label]["dice"] - 0.01
 
 
 # --- bad input ----------------------------------------------------------------------------------
