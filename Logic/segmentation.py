@@ -912,9 +912,11 @@ def _axis_extreme(array, axis, radius, maximum):
     """Extreme of each window of 2 ``radius`` + 1 voxels along ``axis`` of a C-contiguous 3D ``array``:
     the window's voxels are folded in one offset at a time, each fold a pass along x (contiguous)."""
     nk, nj, ni = array.shape
-    out = array.copy()
+    out = array.copy()  # offset 0 folded in
     for k in numba.prange(nk):
         for offset in range(-radius, radius + 1):
+            if offset == 0:
+                continue
             if axis == 0 and 0 <= k + offset < nk:
                 for j in range(nj):
                     _fold(out[k, j], array[k + offset, j], maximum)
@@ -1325,7 +1327,7 @@ def region_grow_array(ct: np.ndarray, spacing, seeds_kji: dict, model: Intensity
         bone = np.isin(grown, sorted(start))
         for voxels in hard_seeds(ct, seeds_kji, model).values():
             bone[tuple(voxels.T)] = True
-        bone = ndimage.binary_fill_holes(bone)
+        bone |= _enclosed(bone)
     with timer.stage("graph cut"):
         # bone pieces holding one label's seeds are that fragment; the fragments of a piece holding
         # several labels' seeds are separated by a min-cut on a coarse grid
