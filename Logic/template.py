@@ -1327,14 +1327,14 @@ def builtin_template(exclude=(), subjects: int = 40, seed: int = 0, spacing_mm: 
     """A template of the built-in atlas leaving out the subjects ``exclude``: the shipped one when it
     matches, else built once into the cache (the pairwise registrations are cached too, so each further
     leave-one-out template costs seconds)."""
-    from fracture_reduction.logic.simulation.atlas import builtin_atlas, cache_dir
+    from fracture_reduction.logic.simulation.atlas import GENERATOR_VERSION, builtin_atlas, cache_dir
     exclude = tuple(sorted(int(k) for k in exclude))
     shipped = shipped_template()
     if (subjects, seed, spacing_mm, exclude) == (40, 0, 2.0, SHIPPED_TEMPLATE_EXCLUDES) and \
             (shipped / "template.json").exists():
         return shipped
     tag = "-".join(str(k) for k in exclude) or "none"
-    folder = cache_dir() / f"template-v{FORMAT_VERSION}-seed{seed}-n{subjects}-{spacing_mm:g}mm-exclude-{tag}"
+    folder = cache_dir() / f"template-v{FORMAT_VERSION}-atlas-v{GENERATOR_VERSION}-seed{seed}-n{subjects}-{spacing_mm:g}mm-exclude-{tag}"
     if not (folder / "template.json").exists():
         build_template(builtin_atlas(subjects, seed), folder, exclude=exclude, spacing_mm=spacing_mm,
                        overwrite=True)

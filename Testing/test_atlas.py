@@ -84,6 +84,26 @@ def test_synthetic_ct_intensities(subject):
     assert dice < 0.95
 
 
+def test_truth_holds_every_voxel_that_the_ct_shows_at_least_half_bone():
+    """A plate two voxels thick beside a thick block, through the atlas' own distances: the plate's
+    signed distance is 0 throughout (its voxels are all boundary), the CT shows it at half bone, and the
+    truth must hold it too, while keeping the soft tissue out."""
+    from fracture_reduction.logic.simulation.anatomy import signed_distance
+    from fracture_reduction.logic.simulation.ct import synthesize_ct
+    mask = np.zeros((40, 40, 40), np.uint8)
+    mask[10:30, 10:30, 8:18] = 1   # a block, 10 voxels thick
+    mask[10:30, 10:30, 24:26] = 1  # a plate, 2 voxels thick, 6 voxels of tissue away from it
+    image = sitk.GetImageFromArray(mask)
+    distance = sitk.GetArrayFromImage(signed_distance(image)).astype(np.float32)
+    assert np.all(distance[10:30, 10:30, 24:26] == 0)
+    labels = atlas_module.labels_from_distances({SACRUM: distance})
+    np.testing.assert_array_equal(labels == SACRUM, mask == 1)
+    ct = sitk.GetArrayFromImage(synthesize_ct({SACRUM: distance}, image, np.random.default_rng(0))).astype(float)
+    plate = ct[12:28, 12:28, 24:26]
+    assert np.median(plate) > 500  # what the truth calls bone, the CT shows as bone
+    assert np.median(ct[12:28, 12:28, 20]) < 150  # the tissue between plate and block
+
+
 def ndimage_dilate(mask, iterations):
     from scipy import ndimage
     return ndimage.binary_dilation(mask, iterations=iterations)

@@ -6,7 +6,7 @@ the nominal C-arm geometry with the ground-truth fragment labels and the CT (``r
 Per dislocated fragment: translation / rotation error against the true intraoperative pose, split in-plane
 / out-of-plane per view (geometry.transform_error along each view's true direction), success (< 5 mm and
 < 5 deg), wall and CPU seconds per registration, the machine's load. Cases are cached in
-``$FRACTURE_REDUCTION_CACHE/registration-bench-v3`` (a case takes minutes to simulate).
+``$FRACTURE_REDUCTION_CACHE/registration-bench-v4`` (a case takes minutes to simulate).
 
     nice -n 5 python benchmarks/bench_registration.py --cases 40 --minutes 60
 
@@ -34,7 +34,7 @@ from machine import describe
 from fracture_reduction.logic.simulation.case import simulate_case
 
 ROOT = Path(__file__).resolve().parent
-CACHE = cache_dir() / "registration-bench-v3"  # v2: moved fragments pasted soft-edged, without their rim; v1: gaps inpainted from the bone beside them too
+CACHE = cache_dir() / "registration-bench-v4"  # v3: cut from atlas v1; v2: moved fragments pasted soft-edged, without their rim; v1: gaps inpainted from the bone beside them too
 
 
 def case_folder(k: int, simulate: bool) -> Path | None:

@@ -8,7 +8,8 @@ Simulated cases: subject k of the built-in 1 mm atlas (40 subjects, seed 0), fra
 with the simulator's seed clicks (``fracture.place_seeds``: 1 seed in small fragments, 2-3 in large ones,
 plus clicks just inside each patch where the fragment touches another without a visible gap, until 90%
 of the patch is within 15 mm of a click). Cases are generated once into the cache
-(``$FRACTURE_REDUCTION_CACHE/segmentation-bench-v4``; v3 pasted moved fragments soft-edged, without
+(``$FRACTURE_REDUCTION_CACHE/segmentation-bench-v5``; v4 was cut from atlas v1, whose truth left out
+the thin bone that its CT shows at half bone; v3 pasted moved fragments soft-edged, without
 their partial-volume rim; v2 held one contact click per patch, v1 none).
 
 Real cases: the two PENGWIN fracture CTs of ``../shared/data/pelvic-fracture-ct`` (README there): the
@@ -760,7 +761,7 @@ never a boundary off by a voxel. Measured on the failing cases of the previous r
 """
 
 def case_folder() -> Path:
-    return cache_dir() / "segmentation-bench-v4"
+    return cache_dir() / "segmentation-bench-v5"
 
 
 def _make_case(k: int) -> str:

@@ -37,7 +37,7 @@ from fracture_reduction.logic.simulation.anatomy import (BONE_NAMES, LEFT_INNOMI
 from fracture_reduction.logic.simulation.ct import synthesize_ct
 
 log = logging.getLogger(__name__)
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2  # 2: truth includes the half-bone voxels (labels_from_distances)
 JOINTS = {"left_sacroiliac": (SACRUM, LEFT_INNOMINATE), "right_sacroiliac": (SACRUM, RIGHT_INNOMINATE),
           "pubic_symphysis": (RIGHT_INNOMINATE, LEFT_INNOMINATE)}
 
@@ -206,12 +206,18 @@ def _corners(image: sitk.Image) -> np.ndarray:
 
 
 def labels_from_distances(distances: dict[int, np.ndarray]) -> np.ndarray:
-    """Label array: each voxel to the bone it is deepest inside (0 where outside every bone)."""
+    """Label array: each voxel to the bone it is deepest inside, where its distance is <= 0 (0 where
+    outside every bone).
+
+    ``<= 0`` is the truth of the CT that :func:`ct.synthesize_ct` makes from the same distances: the
+    voxels it shows at least half bone. The reference's distances are 0 on its boundary voxels, so a
+    sheet of bone one or two voxels thick is 0 throughout; the CT shows it at half bone (~700 HU), and
+    a strict ``< 0`` left it out of the truth."""
     shape = next(iter(distances.values())).shape
     labels = np.zeros(shape, np.uint8)
-    deepest = np.zeros(shape, np.float32)
+    deepest = np.full(shape, np.inf, np.float32)
     for bone in sorted(distances):
-        inside = distances[bone] < deepest
+        inside = (distances[bone] <= 0) & (distances[bone] < deepest)
         labels[inside] = bone
         deepest[inside] = distances[bone][inside]
     return labels
