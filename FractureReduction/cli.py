@@ -30,8 +30,9 @@ def _setup_segment(parser):
                         help="CMF: each fragment also takes the bone-like partial-volume rim within MM, as clinical "
                              "annotations count it (default 0: voxels at least half bone)")
     parser.add_argument("--reclaim", type=float, default=None, metavar="MM",
-                        help="CMF: each fragment takes back the bone it alone reaches within MM, the thin plates "
-                             "and tips the regulariser shaves off (default 30; 0: off)")
+                        help="CMF: each fragment takes back the bone it reaches within MM, the thin plates and tips "
+                             "the regulariser shaves off; bone that another bone's fragment reaches too stays "
+                             "background (default 30; 0: off)")
     _add_common_output(parser, "label map")
 
 

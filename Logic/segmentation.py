@@ -57,13 +57,15 @@ also pays for lying more than ``bone_midline_mm`` past the mid-sagittal plane, w
 the pointwise labelling (:func:`midline_costs`; also when all labels are solved at once; session 21).
 Then each broken bone's fragments are separated inside that bone alone, under the window that stops at
 the trabecular mean (``bones_first``, :func:`cmf_segment_array`).
-After the solve each label takes back the bone (by D1, partial-volume rule included) that it alone
-reaches within ``reclaim_mm`` (30 mm; :func:`grow_rim`): the thin plates and tips (a wing of the ilium,
+After the solve each label takes back the bone (by D1, partial-volume rule included) that it reaches
+within ``reclaim_mm`` (30 mm; :func:`grow_rim`): the thin plates and tips (a wing of the ilium,
 a spine of a fragment) that the regulariser shaved off, which set the Hausdorff distance of most
 fragments (benchmarks/results/segmentation.md, session 12; 6 mm until session 22 left strips of thin
-plate up to 33 mm long, joined to their fragment by a narrow neck). Option ``rim_mm`` then lets each label take
-the bone-like partial-volume rim it alone reaches, the convention of clinical annotations; off, as the
-simulator's labels hold the voxels at least half bone.
+plate up to 33 mm long, joined to their fragment by a narrow neck). Bone that fragments of one bone
+both reach goes to the first to arrive (session 23; it stayed background before); bone that two bones
+reach stays background. Option ``rim_mm`` then lets each label take the bone-like partial-volume rim
+it reaches, the convention of clinical annotations; off, as the simulator's labels hold the voxels at
+least half bone.
 
 It is solved coarse to fine, on narrow bands, in physical units (spacing, origin and direction of the
 CT honoured): on a grid of about 2 mm wherever labels compete (a fragment wherever its front arrives, or
@@ -670,24 +672,72 @@ def keep_seeded_components(labels: np.ndarray, seeds_kji: dict) -> np.ndarray:
 
 def grow_rim(labels: np.ndarray, bone_like: np.ndarray, spacing, reach_mm: float) -> np.ndarray:
     """Each label takes the background voxels that are ``bone_like`` and reachable from it through such
-    voxels in face steps within ``reach_mm`` (steps of the finest spacing), unless another label reaches
-    them too (in place, returned). A gap between two labels stays background, since both reach it. With
-    D1's bone (``reclaim_mm``): the thin plates and tips the regulariser shaved off; with the intensity
-    model's bone before the partial-volume rule (``rim_mm``): the rim annotators count as bone."""
+    voxels in face steps within ``reach_mm`` (steps of the finest spacing), in place, returned.
+
+    Where fragments of one bone (PENGWIN decade) both reach a voxel, the first to arrive takes it (a tie
+    stays background); where labels of two bones reach it, it stays background, so a gap between two
+    bones stays open. With D1's bone (``reclaim_mm``): the thin plates and tips the regulariser shaved off;
+    with the intensity model's bone before the partial-volume rule (``rim_mm``): the rim annotators count
+    as bone."""
     steps = max(1, int(round(reach_mm / min(spacing))))
-    faces = ndimage.generate_binary_structure(3, 1)
     free = bone_like & (labels == 0)
+    present = [int(v) for v in np.unique(labels[labels > 0])]
+    bones = {}
+    for value in present:
+        bones.setdefault(_decade(value), []).append(value)
     claimed = np.zeros(labels.shape, labels.dtype)
-    contested = np.zeros(labels.shape, bool)
-    for value in np.unique(labels[labels > 0]):
-        box = bounding_box(labels == value, steps + 1)
-        own = labels[box] == value
-        reached = ndimage.binary_dilation(own, faces, iterations=steps, mask=free[box] | own) & ~own
-        contested[box] |= reached & (claimed[box] != 0)
-        claimed[box][reached & (claimed[box] == 0)] = value
-    take = (claimed > 0) & ~contested
+    reached_by = np.zeros(labels.shape, np.uint8)  # how many bones reach each voxel
+    for members in bones.values():
+        own = np.isin(labels, members)
+        box = bounding_box(own, steps + 1)
+        owner, arrival = _first_arrival(np.where(own[box], labels[box], 0).astype(labels.dtype),
+                                        np.ascontiguousarray(free[box]), steps)
+        reached = arrival > 0
+        reached_by[box] += reached
+        claimed[box][reached] = owner[reached]
+    take = (reached_by == 1) & (claimed > 0)
     labels[take] = claimed[take]
     return labels
+
+
+@numba.njit(cache=True)
+def _first_arrival(sources, free, steps):
+    """Breadth-first fronts from every labelled voxel of ``sources`` through the ``free`` voxels in face
+    steps, at most ``steps``: ``(owner, arrival)``, the label that reached each voxel first (0 for a tie
+    between labels, and where none arrived) and its step (-1 where none arrived, 0 at the sources)."""
+    nz, ny, nx = sources.shape
+    label = sources.ravel()
+    passable = free.ravel()
+    owner = label.copy()
+    arrival = np.full(label.size, -1, np.int32)
+    queue = np.empty(label.size, np.int64)
+    tail = 0
+    for i in range(label.size):
+        if label[i] > 0:
+            arrival[i] = 0
+            queue[tail] = i
+            tail += 1
+    plane = ny * nx
+    for head in range(label.size):
+        if head == tail:
+            break
+        i = queue[head]
+        step = arrival[i]
+        if step >= steps or owner[i] == 0:  # at the reach, or a tie, which carries no label on
+            continue
+        z, y, x = i // plane, (i // nx) % ny, i % nx
+        for j, inside in ((i - plane, z > 0), (i + plane, z < nz - 1), (i - nx, y > 0),
+                          (i + nx, y < ny - 1), (i - 1, x > 0), (i + 1, x < nx - 1)):
+            if not inside or not passable[j] or label[j] > 0:
+                continue
+            if arrival[j] < 0:
+                arrival[j] = step + 1
+                owner[j] = owner[i]
+                queue[tail] = j
+                tail += 1
+            elif arrival[j] == step + 1 and owner[j] != owner[i]:
+                owner[j] = 0
+    return owner.reshape(sources.shape), arrival.reshape(sources.shape)
 
 
 def fill_cavities(labels: np.ndarray, values, spacing=None, closing_mm: float = 0.0) -> np.ndarray:
@@ -743,7 +793,7 @@ class CMFParameters:
     max_edge: float = 8.0              # cap of the geodesic's exponent (local cost <= e^8)
     partial_volume_occupancy: float | None = 0.5  # bone fraction a surface voxel needs (None: off)
     partial_volume_cortex_sd: float = 1.0  # ... beside cortex denser than cortical mean - this many SD
-    reclaim_mm: float = 30.0           # labels then take the bone (by D1) they alone reach within this (0: off)
+    reclaim_mm: float = 30.0           # labels then take the bone (by D1) they reach within this (0: off; grow_rim)
     rim_mm: float = 0.0                # labels then take the bone-like rim within this, as annotators do (0: off)
     coarse_mm: float = 2.0             # voxel size of the coarse level (one level if the CT is coarser)
     fine_margin: float | None = None   # fine level: voxels whose best label wins by more are not solved

@@ -122,22 +122,38 @@ def test_keep_seeded_components_gives_orphans_to_the_fragment_they_touch():
     assert np.all(out[1:4, 1:4, 0:3] == 11)
 
 
-def test_grow_rim_takes_a_free_surface_rim_but_not_a_gap_between_labels():
+def test_grow_rim_takes_a_free_surface_rim_but_not_a_gap_between_bones():
     labels = np.zeros((7, 7, 20), np.uint8)
     labels[2:5, 2:5, 2:8] = 1
-    labels[2:5, 2:5, 10:16] = 2          # two voxels of gap between 1 and 2 (x = 8, 9)
+    labels[2:5, 2:5, 10:16] = 11         # another bone; two voxels of gap between 1 and 11 (x = 8, 9)
     bone_like = np.zeros(labels.shape, bool)
     bone_like[1:6, 1:6, 1:17] = True     # a one-voxel rim all round both, and the gap
     bone_like[3, 3, 19] = True           # bone-like, but reached only through tissue
     out = seg.grow_rim(labels.copy(), bone_like, (1.0, 1.0, 1.0), 2.0)
     assert np.all(out[1, 2:5, 2:8] == 1) and np.all(out[2:5, 2:5, 1] == 1)   # the rim joins its label
-    assert np.all(out[2:5, 2:5, 16] == 2)
-    assert np.all(out[2:5, 2:5, 8:10] == 0)                                  # both reach the gap: it stays open
+    assert np.all(out[2:5, 2:5, 16] == 11)
+    assert np.all(out[2:5, 2:5, 8:10] == 0)                                  # both bones reach the gap: it stays open
     assert out[3, 3, 19] == 0
     assert np.all(out[labels > 0] == labels[labels > 0])                      # labels only grow
-    bone_like[3, 3, 16:19] = True        # a bone-like line leading away from 2: taken up to the reach only
+    bone_like[3, 3, 16:19] = True        # a bone-like line leading away from 11: taken up to the reach only
     out = seg.grow_rim(labels.copy(), bone_like, (1.0, 1.0, 1.0), 2.0)
-    assert out[3, 3, 17] == 2 and out[3, 3, 18] == 0 and out[3, 3, 19] == 0
+    assert out[3, 3, 17] == 11 and out[3, 3, 18] == 0 and out[3, 3, 19] == 0
+
+
+def test_grow_rim_splits_bone_between_fragments_of_one_bone_by_first_arrival():
+    labels = np.zeros((7, 7, 24), np.uint8)
+    labels[2:5, 2:5, 2:8] = 11
+    labels[2:5, 2:5, 13:19] = 12         # the same bone; five voxels of missed bone between (x = 8-12)
+    bone_like = np.zeros(labels.shape, bool)
+    bone_like[2:5, 2:5, 2:19] = True
+    bone_like[3, 3, 19:22] = True        # a spine off 12
+    out = seg.grow_rim(labels.copy(), bone_like, (1.0, 1.0, 1.0), 10.0)
+    assert np.all(out[2:5, 2:5, 8:10] == 11) and np.all(out[2:5, 2:5, 11:13] == 12)  # each takes its nearer half
+    assert np.all(out[2:5, 2:5, 10] == 0)                                    # equidistant: a tie stays background
+    assert np.all(out[3, 3, 19:22] == 12)   # 11 reaches the spine too, but later than 12
+    # on a grid of 0.5 mm a reach of 1 mm is two steps: the spine's tip (three steps) stays background
+    out = seg.grow_rim(labels.copy(), bone_like, (0.5, 0.5, 0.5), 1.0)
+    assert np.all(out[3, 3, 19:21] == 12) and out[3, 3, 21] == 0 and out[3, 3, 10] == 0
 
 
 def test_reclaim_gives_back_a_thin_plate_the_regulariser_shaved_off(phantom):
