@@ -164,7 +164,11 @@ def test_gaps_left_behind_are_tissue_not_bone(simulated, subject):
     healthy = sitk.GetArrayFromImage(subject["labels"])
     labels = sitk.GetArrayFromImage(case["labels"])
     ct = sitk.GetArrayFromImage(case["ct"]).astype(float)
-    vacated = (healthy > 0) & (labels == 0)
+    # the voxels next to a fragment hold its partial-volume rim, moved with it: a draw that moves the
+    # fragments a few mm leaves little else of the vacated place
+    beside = ndimage.binary_dilation(labels > 0)
+    vacated = (healthy > 0) & (labels == 0) & ~beside
+    assert np.count_nonzero(vacated) > 500
     assert np.median(ct[vacated]) < 150  # inpainted soft tissue, not the bone that moved away
 
 
