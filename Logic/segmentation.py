@@ -58,14 +58,14 @@ the pointwise labelling (:func:`midline_costs`; also when all labels are solved 
 Then each broken bone's fragments are separated inside that bone alone, under the window that stops at
 the trabecular mean (``bones_first``, :func:`cmf_segment_array`).
 After the solve each label takes back the bone (by D1, partial-volume rule included) that it reaches
-within ``reclaim_mm`` (30 mm; :func:`grow_rim`): the thin plates and tips (a wing of the ilium,
+within ``reclaim_mm`` (60 mm; :func:`grow_rim`): the thin plates and tips (a wing of the ilium,
 a spine of a fragment) that the regulariser shaved off, which set the Hausdorff distance of most
 fragments (benchmarks/results/segmentation.md, session 12; 6 mm until session 22 left strips of thin
-plate up to 33 mm long, joined to their fragment by a narrow neck). Bone that fragments of one bone
-both reach goes to the first to arrive (session 23; it stayed background before); bone that two bones
-reach stays background. Option ``rim_mm`` then lets each label take the bone-like partial-volume rim
-it reaches, the convention of clinical annotations; off, as the simulator's labels hold the voxels at
-least half bone.
+plate up to 33 mm long, joined to their fragment by a narrow neck; 30 until session 23 left a wing's
+plate 64 mm across). Bone that fragments of one bone both reach goes to the first to arrive (session
+23; it stayed background before); bone that two bones reach stays background. Option ``rim_mm`` then
+lets each label take the bone-like partial-volume rim it reaches, the convention of clinical
+annotations; off, as the simulator's labels hold the voxels at least half bone.
 
 It is solved coarse to fine, on narrow bands, in physical units (spacing, origin and direction of the
 CT honoured): on a grid of about 2 mm wherever labels compete (a fragment wherever its front arrives, or
@@ -793,7 +793,7 @@ class CMFParameters:
     max_edge: float = 8.0              # cap of the geodesic's exponent (local cost <= e^8)
     partial_volume_occupancy: float | None = 0.5  # bone fraction a surface voxel needs (None: off)
     partial_volume_cortex_sd: float = 1.0  # ... beside cortex denser than cortical mean - this many SD
-    reclaim_mm: float = 30.0           # labels then take the bone (by D1) they reach within this (0: off; grow_rim)
+    reclaim_mm: float = 60.0           # labels then take the bone (by D1) they reach within this (0: off; grow_rim)
     rim_mm: float = 0.0                # labels then take the bone-like rim within this, as annotators do (0: off)
     coarse_mm: float = 2.0             # voxel size of the coarse level (one level if the CT is coarser)
     fine_margin: float | None = None   # fine level: voxels whose best label wins by more are not solved

@@ -168,7 +168,7 @@ def test_reclaim_gives_back_a_thin_plate_the_regulariser_shaved_off(phantom):
     ct_plate.CopyInformation(ct)
     truth_plate.CopyInformation(truth)
     scores = {}
-    for reclaim in (0.0, 6.0, None):  # None: the default reach (30 mm)
+    for reclaim in (0.0, 6.0, None):  # None: the default reach (60 mm)
         result = seg.segment(ct_plate, seeds, "cmf", **({} if reclaim is None else {"reclaim_mm": reclaim}))
         kept = np.mean(sitk.GetArrayFromImage(result.labels)[plate] == 11)
         scores[reclaim] = kept, metrics.evaluate(truth_plate, result.labels)["fragments"]
