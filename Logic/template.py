@@ -1334,7 +1334,8 @@ def builtin_template(exclude=(), subjects: int = 40, seed: int = 0, spacing_mm: 
             (shipped / "template.json").exists():
         return shipped
     tag = "-".join(str(k) for k in exclude) or "none"
-    folder = cache_dir() / f"template-v{FORMAT_VERSION}-atlas-v{GENERATOR_VERSION}-seed{seed}-n{subjects}-{spacing_mm:g}mm-exclude-{tag}"
+    folder = cache_dir() / (f"template-v{FORMAT_VERSION}-atlas-v{GENERATOR_VERSION}-seed{seed}-n{subjects}-"
+                            f"{spacing_mm:g}mm-exclude-{tag}")
     if not (folder / "template.json").exists():
         build_template(builtin_atlas(subjects, seed), folder, exclude=exclude, spacing_mm=spacing_mm,
                        overwrite=True)

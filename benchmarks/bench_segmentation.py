@@ -50,6 +50,55 @@ REAL_CT_DIR = REPO.parent / "shared" / "data" / "pelvic-fracture-ct"
 
 # Hand-written notes of past runs, newest first; the report carries them below its table.
 NOTES = """
+## 2026-12-21, session 23: the simulator's truth, and the reclaim by first arrival
+
+**The truth left out thin bone that its CT shows.** The sacrum's Hausdorff distance was 4.4-5.8 mm in 27
+of 30 cases, always at the same spot (its inferior-posterior tip), where the CT shows 450-630 HU up to
+5 mm beyond the truth. The reference's signed distances (SimpleITK's Maurer map) are 0 on its boundary
+voxels, so a sheet of bone one or two voxels thick is 0 throughout; `synthesize_ct` gives such voxels
+half bone (occupancy 0.5 - d, ~700 HU), while `labels_from_distances` took only d < 0. The label maps
+now hold d <= 0, the voxels the CT shows at least half bone: 211-422 more voxels of sacrum and
+137-271 per innominate in each subject (test: a plate two voxels thick beside a block). Atlas generator
+version 2; cache segmentation-bench-v5, whose fracture draws are new (the dissection draws from the
+bone's voxels); registration-bench-v4; the template cache is keyed by the atlas version. Session 22's
+sacrum segmentations scored against the corrected truth (20 cases): HD 4.4-5.8 -> 2.8-4.6 mm. On the
+new cases, with session 22's code, the sacrum's HD has median 3.1 mm (4.9 on v4) and "added" bone
+(segmentation where the truth has none) is 7% of the summed HD (25% on v4). The shipped template, and
+the template, planning and registration results, are still atlas 1's.
+
+**Bone that two fragments of one bone reach goes to the first to arrive** (`grow_rim`,
+`_first_arrival`: compiled breadth-first fronts in face steps; a tie stays background). Until now such
+bone stayed background, however large. Bone that two bones reach still stays background: giving it to
+the first arrival too (tried on session 22's labels) gave case_023 2.4 k voxels of fragment 21 to 11.
+The stage takes 0.38-0.48 s instead of 0.93 (mean over the 30 cases).
+
+**The reclaim reaches 60 mm** (was 30): case_000's fragment 21 had lost a plate of its wing
+9.3 k voxels and 64 mm across, joined to it over 68 voxel faces, of which 30 mm took back only a
+quarter.
+
+Three runs on the 30 v5 cases and the real CTs (2 cores, znver1; other jobs beside each run, so the
+wall times are pessimistic):
+
+| | goal | session 22's code | + first arrival | + reach 60 mm (default) |
+|---|---|---|---|---|
+| Dice, mean +- SD | >= 0.95 | 0.965 +- 0.032 | 0.965 +- 0.032 | 0.966 +- 0.032 |
+| Hausdorff (mm), mean +- SD; median | <= 2.0 | 6.85 +- 11.34; 3.32 | 6.55 +- 11.32; 3.32 | 6.42 +- 11.19; 3.16 |
+| HD95 (mm) | | 1.87 | 1.87 | 1.87 |
+| success | >= 99% | 97% | 97% | 97% |
+| real CTs: mean; min (with the annotators' rim) | >= 0.93 | 0.938; 0.812 (0.959; 0.825) | 0.940; 0.812 (0.960; 0.825) | 0.940; 0.812 (0.960; 0.825) |
+| fragments better / worse by > 0.5 mm than the column before | | | 16 / 5 | 4 / 2 |
+| reclaim stage, s per case | | 0.93 | 0.38 | 0.48 |
+| wall (CPU) s per case | <= 20 | 26.7 (35.6) | 25.9 (32.6) | 31.0 (33.0) |
+
+- First arrival's largest gains: case_025's 21 16.8 -> 7.6 mm, case_004's 11 12.7 -> 5.1, case_009's 11
+  12.6 -> 5.9; losses: case_009's 12 1.4 -> 6.4, case_025's 23 1.7 -> 5.4 (bone the truth gives to the
+  fragment that arrives later).
+- Reach 60: case_001's 23 18.4 -> 2.0, case_000's 21 45.7 -> 39.5; case_012's 21 12.7 -> 19.4.
+- Where the Hausdorff distance is now (session 22's code on v5): missed bone 45% of the summed HD, pieces
+  swapped within a bone 23%, between bones 18%, added bone 7%, the boundary 7%.
+- The one failing case is case_014 (bilateral-2): fragment 12 took 50 k voxels of 11 (Dice 0.66), a
+  same-bone swap.
+
 ## 2026-12-20, session 22: the same segmentation in two thirds of the time
 
 Profiled (pyinstrument, line_profiler) on case_003, one warm process: 23.5 s, of which the max-flow
