@@ -125,6 +125,14 @@ def _decade(label) -> int:
     return (int(label) - 1) // 10 + 1
 
 
+def _labels_by_decade(labels) -> dict[int, list]:
+    """``labels`` grouped by :func:`_decade`, in their order: {decade: [labels of that bone]}."""
+    groups = {}
+    for label in labels:
+        groups.setdefault(_decade(label), []).append(label)
+    return groups
+
+
 # the decades of the two innominates, whose labels the midline prior keeps apart
 LEFT_DECADE = _decade(FRAGMENT_BASE[LEFT_INNOMINATE])
 RIGHT_DECADE = _decade(FRAGMENT_BASE[RIGHT_INNOMINATE])
@@ -681,10 +689,7 @@ def grow_rim(labels: np.ndarray, bone_like: np.ndarray, spacing, reach_mm: float
     as bone."""
     steps = max(1, int(round(reach_mm / min(spacing))))
     free = bone_like & (labels == 0)
-    present = [int(v) for v in np.unique(labels[labels > 0])]
-    bones = {}
-    for value in present:
-        bones.setdefault(_decade(value), []).append(value)
+    bones = _labels_by_decade(int(v) for v in np.unique(labels[labels > 0]))
     claimed = np.zeros(labels.shape, labels.dtype)
     reached_by = np.zeros(labels.shape, np.uint8)  # how many bones reach each voxel
     for members in bones.values():
@@ -1083,9 +1088,7 @@ def cmf_segment_array(ct: np.ndarray, spacing, seeds_kji: dict, model: Intensity
     stops at the trabecular mean (``distance_window_sd`` = 0), where a contact between fragments of one
     bone must not trap a front. Otherwise all labels at once (:func:`cmf_solve`)."""
     timer = timer or StageTimer()
-    bones = {}
-    for label in seeds_kji:
-        bones.setdefault(_decade(label), []).append(label)
+    bones = _labels_by_decade(seeds_kji)
     if not params.bones_first or len(bones) < 2 or len(bones) == len(seeds_kji):
         return cmf_solve(ct, spacing, seeds_kji, model, params, timer, probability=probability,
                          prior=_midline_prior(params, bones))
