@@ -245,11 +245,11 @@ def run_demo(args) -> int:
 
     timer = StageTimer(echo)
     # --quick: the case on a 2 mm grid and coarse views; the template is the same held-out one.
-    subjects, spacing, views = (6, 2.0, ViewSettings(shape=(256, 256), pixel_size_mm=1.2)) if args.quick \
-        else (40, 1.0, ViewSettings())
+    spacing, views = (2.0, ViewSettings(shape=(256, 256), pixel_size_mm=1.2)) if args.quick else (1.0, ViewSettings())
     print(f"{PROG} {__version__} demo: {args.category}, subject {args.subject}, seed {args.seed}")
     with timer.stage("built-in atlas (generated once, then cached)"):
-        atlas = builtin_atlas(subjects, 0, spacing)
+        # subjects are drawn independently, so the atlas up to the case's subject holds the same one
+        atlas = builtin_atlas(args.subject + 1, 0, spacing)
     with timer.stage(f"template without subject {args.subject} (shipped, or built once and cached)"):
         template = builtin_template(exclude=[args.subject])
     with timer.stage("simulate a fractured case and its fluoroscopy"):

@@ -55,24 +55,28 @@ def acetabulum_centre(labels, label, grid_mm=5.0):
     mask = labels["array"] == label
     shell = mask & ~ndimage.binary_erosion(mask)
     surface = lps(labels, shell)
-    surface = surface[np.unique(np.floor(surface / 2.0), axis=0, return_index=True)[1]]  # ~2 mm sampling
+    surface = surface[np.unique(np.floor(surface / 3.0), axis=0, return_index=True)[1]]  # ~3 mm sampling
     tree = cKDTree(surface)
     lo, hi = surface.min(0) - 32.0, surface.max(0) + 32.0
     grid = np.stack(np.meshgrid(*[np.arange(lo[i], hi[i], grid_mm) for i in range(3)], indexing="ij"),
                     axis=-1).reshape(-1, 3)
     depth, _ = tree.query(grid)
     candidates = grid[(depth >= 18.0) & (depth <= 32.0)]
-    bins = fibonacci_sphere(200)
-    best, best_score = None, -1.0
-    for centre, near in zip(candidates, tree.query_ball_point(candidates, 36.0)):
-        if len(near) < 20:
-            continue
-        d = surface[near] - centre
-        d /= np.linalg.norm(d, axis=1, keepdims=True)
-        score = np.unique(np.argmax(d @ bins.T, axis=1)).size / len(bins)
-        if score > best_score:
-            best, best_score = centre, score
-    return best, best_score
+    bins = fibonacci_sphere(200).astype(np.float32)
+    # every (candidate, surface point) pair within 36 mm, in chunks: the direction bins that each
+    # candidate sees, counted without a Python loop over candidates
+    score = np.full(len(candidates), -1.0)
+    for start in range(0, len(candidates), 2000):
+        chunk = candidates[start:start + 2000]
+        near = tree.query_ball_point(chunk, 36.0)
+        counts = np.array([len(n) for n in near])
+        owner = np.repeat(np.arange(len(chunk)), counts)
+        d = (surface[np.concatenate(near).astype(int)] - chunk[owner]).astype(np.float32)
+        seen = np.unique(owner * len(bins) + np.argmax(d @ bins.T, axis=1))
+        chunk_score = np.bincount(seen // len(bins), minlength=len(chunk)) / len(bins)
+        score[start:start + len(chunk)] = np.where(counts >= 20, chunk_score, -1.0)
+    best = int(np.argmax(score))
+    return candidates[best], score[best]
 
 
 @pytest.fixture(scope="module")

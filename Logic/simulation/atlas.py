@@ -18,6 +18,7 @@ and its sim(3) 7-vector) together with the measured joint gaps.
 
 from __future__ import annotations
 
+import functools
 import logging
 import os
 from dataclasses import asdict, dataclass, field
@@ -32,8 +33,7 @@ from fracture_reduction.logic.errors import InputError
 from fracture_reduction.logic.geometry import (affine_transform, apply_transform, compose, invert, rigid_matrix, sim3_log,
                                                 similarity_matrix, translation_matrix)
 from fracture_reduction.logic.simulation.anatomy import (BONE_NAMES, LEFT_INNOMINATE, RIGHT_INNOMINATE,
-                                                         SACRUM, bone_signed_distances, reference_labels,
-                                                         signed_distance)
+                                                         SACRUM, bone_signed_distances, reference_labels)
 from fracture_reduction.logic.simulation.ct import synthesize_ct
 
 log = logging.getLogger(__name__)
@@ -78,21 +78,34 @@ class Reference:
 
 
 def prepare_reference(labels: sitk.Image | None = None) -> Reference:
-    labels = labels if labels is not None else reference_labels()
+    """The reference of an atlas drawn from ``labels`` (default: the built-in reference pelvis, prepared
+    once per process and shared, so callers must not modify it)."""
+    if labels is None:
+        return _builtin_reference()
     distances = bone_signed_distances(labels)
     stats = sitk.LabelShapeStatisticsImageFilter()
     stats.Execute(labels)
     centroids = {bone: np.array(stats.GetCentroid(bone)) for bone in BONE_NAMES}
     reference = Reference(labels, distances, centroids)
     for joint, (a, b) in JOINTS.items():
-        reference.joint_centers[joint] = _contact_center(labels, a, b)
+        reference.joint_centers[joint] = _contact_center(labels, a, b, distances[b])
     return reference
 
 
-def _contact_center(labels: sitk.Image, a: int, b: int, within_mm: float = 8.0) -> np.ndarray:
-    """Centre (LPS) of the voxels of bone ``a`` within ``within_mm`` of bone ``b``."""
-    near_b = sitk.GetArrayFromImage(signed_distance(labels == b)) < within_mm
-    kji = np.argwhere(near_b & (sitk.GetArrayFromImage(labels) == a))
+@functools.lru_cache(maxsize=1)
+def _builtin_reference() -> Reference:
+    return prepare_reference(reference_labels())
+
+
+def _contact_center(labels: sitk.Image, a: int, b: int, distance_b: sitk.Image, within_mm: float = 8.0) -> np.ndarray:
+    """Centre (LPS) of the voxels of bone ``a`` within ``within_mm`` of bone ``b``.
+
+    ``distance_b``: b's signed distance on a crop of ``labels`` whose margin exceeds ``within_mm``, so
+    every voxel that near b lies in the crop, with the distance it has on the whole grid."""
+    lower = np.round(labels.TransformPhysicalPointToContinuousIndex(distance_b.GetOrigin())).astype(int)
+    box = tuple(slice(lo, lo + n) for lo, n in zip(lower[::-1], distance_b.GetSize()[::-1]))
+    near_b = sitk.GetArrayFromImage(distance_b) < within_mm
+    kji = np.argwhere(near_b & (sitk.GetArrayViewFromImage(labels)[box] == a)) + lower[::-1]
     if len(kji) == 0:
         raise ValueError(f"bones {BONE_NAMES[a]} and {BONE_NAMES[b]} do not meet within {within_mm} mm")
     index = kji.mean(0)[::-1]
@@ -347,7 +360,6 @@ def generate_atlas(out, subjects: int = 40, seed: int = 0, params: AtlasParamete
             with multiprocessing.get_context("spawn").Pool(workers, _init_worker, (1,)) as pool:
                 records = pool.starmap(_generate_and_write, jobs)
         else:
-            _init_worker()
             records = [_generate_and_write(*job) for job in jobs]
         io.write_json(folder / "atlas.json", {
             "format": "fracture-reduction atlas", "generator_version": GENERATOR_VERSION,
@@ -359,18 +371,12 @@ def generate_atlas(out, subjects: int = 40, seed: int = 0, params: AtlasParamete
     return out
 
 
-_WORKER_REFERENCE: Reference | None = None  # per-process cache: the reference is identical for all jobs
-
-
-def _init_worker(threads: int | None = None):
-    global _WORKER_REFERENCE
-    if threads:
-        sitk.ProcessObject.SetGlobalDefaultNumberOfThreads(threads)  # the pool already uses every core
-    _WORKER_REFERENCE = prepare_reference()
+def _init_worker(threads: int):
+    sitk.ProcessObject.SetGlobalDefaultNumberOfThreads(threads)  # the pool already uses every core
 
 
 def _generate_and_write(index, seed, params, with_ct, folder) -> dict:
-    subject = generate_subject(_WORKER_REFERENCE, index, seed, params, with_ct)
+    subject = generate_subject(prepare_reference(), index, seed, params, with_ct)
     name = subject_names(index + 1)[index]
     sitk.WriteImage(subject["labels"], os.path.join(folder, f"{name}_labels.nii.gz"), True, 1)
     if with_ct:
