@@ -32,7 +32,7 @@ def _setup_segment(parser):
     parser.add_argument("--reclaim", type=float, default=None, metavar="MM",
                         help="CMF: each fragment takes back the bone it reaches within MM, the thin plates and tips "
                              "the regulariser shaves off; bone that another bone's fragment reaches too stays "
-                             "background (default 60; 0: off)")
+                             "background, unless the max-flow gave it to one of them (default 120; 0: off)")
     _add_common_output(parser, "label map")
 
 

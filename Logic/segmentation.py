@@ -58,12 +58,15 @@ the pointwise labelling (:func:`midline_costs`; also when all labels are solved 
 Then each broken bone's fragments are separated inside that bone alone, under the window that stops at
 the trabecular mean (``bones_first``, :func:`cmf_segment_array`).
 After the solve each label takes back the bone (by D1, partial-volume rule included) that it reaches
-within ``reclaim_mm`` (60 mm; :func:`grow_rim`): the thin plates and tips (a wing of the ilium,
-a spine of a fragment) that the regulariser shaved off, which set the Hausdorff distance of most
+within ``reclaim_mm`` (120 mm in face steps; :func:`grow_rim`): the thin plates and tips (a wing of the
+ilium, a spine of a fragment) that the regulariser shaved off, which set the Hausdorff distance of most
 fragments (benchmarks/results/segmentation.md, session 12; 6 mm until session 22 left strips of thin
 plate up to 33 mm long, joined to their fragment by a narrow neck; 30 until session 23 left a wing's
-plate 64 mm across). Bone that fragments of one bone both reach goes to the first to arrive (session
-23; it stayed background before); bone that two bones reach stays background. Option ``rim_mm`` then
+plate 64 mm across; 60 until session 24 stopped short of a piece that the bones stage had cut loose
+12 mm from its bone). Bone that fragments of one bone both reach goes to the first to arrive (session
+23; it stayed background before); bone that two bones reach stays background, unless the max-flow gave
+it to one of them and only the connectivity rule took it away (a piece cut loose from its seeds,
+``reclaim_detached``; session 24): that bone takes it. Option ``rim_mm`` then
 lets each label take the bone-like partial-volume rim it reaches, the convention of clinical
 annotations; off, as the simulator's labels hold the voxels at least half bone.
 
@@ -651,9 +654,10 @@ def _face_neighbours(mask: np.ndarray) -> np.ndarray:
 
 # --- post-processing ----------------------------------------------------------------------------
 
-def keep_seeded_components(labels: np.ndarray, seeds_kji: dict) -> np.ndarray:
+def keep_seeded_components(labels: np.ndarray, seeds_kji: dict, detached: np.ndarray | None = None) -> np.ndarray:
     """Each label keeps only its face-connected pieces that hold one of its seeds; an orphan piece goes to
-    the fragment it shares most faces with, or to background if it touches none (in place, returned)."""
+    the fragment it shares most faces with, or to background if it touches none (in place, returned).
+    ``detached``: if given (labels' shape), receives the label of each orphan that went to background."""
     faces = ndimage.generate_binary_structure(3, 1)
     for _ in range(3):  # an orphan can touch another orphan; three passes settle every real case
         changed = False
@@ -672,27 +676,32 @@ def keep_seeded_components(labels: np.ndarray, seeds_kji: dict) -> np.ndarray:
                 ring = labels[box][_face_neighbours(orphan) & ~orphan]
                 ring = ring[(ring != 0) & (ring != label)]
                 labels[box][orphan] = np.bincount(ring).argmax() if len(ring) else 0
+                if detached is not None and not len(ring):
+                    detached[box][orphan] = label
                 changed = True
         if not changed:
             break
     return labels
 
 
-def grow_rim(labels: np.ndarray, bone_like: np.ndarray, spacing, reach_mm: float) -> np.ndarray:
+def grow_rim(labels: np.ndarray, bone_like: np.ndarray, spacing, reach_mm: float,
+             prefer: np.ndarray | None = None) -> np.ndarray:
     """Each label takes the background voxels that are ``bone_like`` and reachable from it through such
     voxels in face steps within ``reach_mm`` (steps of the finest spacing), in place, returned.
 
     Where fragments of one bone (PENGWIN decade) both reach a voxel, the first to arrive takes it (a tie
     stays background); where labels of two bones reach it, it stays background, so a gap between two
-    bones stays open. With D1's bone (``reclaim_mm``): the thin plates and tips the regulariser shaved off;
+    bones stays open, unless ``prefer`` (a decade per voxel, 0 for none) names one of them: that bone
+    then takes it. With D1's bone (``reclaim_mm``): the thin plates and tips the regulariser shaved off;
     with the intensity model's bone before the partial-volume rule (``rim_mm``): the rim annotators count
     as bone."""
     steps = max(1, int(round(reach_mm / min(spacing))))
     free = bone_like & (labels == 0)
     bones = _labels_by_decade(int(v) for v in np.unique(labels[labels > 0]))
     claimed = np.zeros(labels.shape, labels.dtype)
+    preferred = np.zeros(labels.shape, labels.dtype)  # the owner within the bone that ``prefer`` names
     reached_by = np.zeros(labels.shape, np.uint8)  # how many bones reach each voxel
-    for members in bones.values():
+    for decade, members in bones.items():
         own = np.isin(labels, members)
         box = bounding_box(own, steps + 1)
         owner, arrival = _first_arrival(np.where(own[box], labels[box], 0).astype(labels.dtype),
@@ -700,8 +709,13 @@ def grow_rim(labels: np.ndarray, bone_like: np.ndarray, spacing, reach_mm: float
         reached = arrival > 0
         reached_by[box] += reached
         claimed[box][reached] = owner[reached]
+        if prefer is not None:
+            named = reached & (prefer[box] == decade)
+            preferred[box][named] = owner[named]
     take = (reached_by == 1) & (claimed > 0)
     labels[take] = claimed[take]
+    contested = (reached_by > 1) & (preferred > 0)
+    labels[contested] = preferred[contested]
     return labels
 
 
@@ -798,9 +812,11 @@ class CMFParameters:
     max_edge: float = 8.0              # cap of the geodesic's exponent (local cost <= e^8)
     partial_volume_occupancy: float | None = 0.5  # bone fraction a surface voxel needs (None: off)
     partial_volume_cortex_sd: float = 1.0  # ... beside cortex denser than cortical mean - this many SD
-    reclaim_mm: float = 60.0           # labels then take the bone (by D1) they reach within this (0: off; grow_rim)
+    reclaim_mm: float = 120.0          # labels then take the bone (by D1) they reach within this (0: off; grow_rim)
+    reclaim_detached: bool = True      # ... where two bones reach it, the bone whose max-flow piece it was
     rim_mm: float = 0.0                # labels then take the bone-like rim within this, as annotators do (0: off)
     coarse_mm: float = 2.0             # voxel size of the coarse level (one level if the CT is coarser)
+    bone_coarse_max: bool = False      # bones stage, coarse level: background pays a block's largest P(bone) (measured, off)
     fine_margin: float | None = None   # fine level: voxels whose best label wins by more are not solved
     fragment_band: int = 2             # fine level: fragments compete this many coarse voxels into bone
     fine_geodesic: bool = False        # D2 at the fine level from its own fast marching (else coarse T)
@@ -1075,9 +1091,11 @@ def solve_band(free: np.ndarray, fixed: np.ndarray, candidates, costs, g: np.nda
 
 def cmf_segment_array(ct: np.ndarray, spacing, seeds_kji: dict, model: IntensityModel,
                       params: CMFParameters = CMFParameters(), timer: StageTimer | None = None,
-                      probability: np.ndarray | None = None) -> tuple:
+                      probability: np.ndarray | None = None, detached: np.ndarray | None = None) -> tuple:
     """Label array of ``ct`` ([z, y, x] HU, spacing (x, y, z) mm) from seed voxels ``{label: (k, 3)}``:
     ``(labels uint8, info)``. ``probability``: :func:`data_probability` of ``ct``, if the caller has it.
+    ``detached``: if given (``ct``'s shape), receives the decade of each piece that the max-flow gave a
+    bone but that came loose from the bone's seeds and went to background (:func:`keep_seeded_components`).
 
     With ``bones_first`` (and fragments of more than one bone, one of them broken) in two stages, as the
     geodesic's window must differ between them: first the bones, each seeded with all its fragments'
@@ -1090,18 +1108,22 @@ def cmf_segment_array(ct: np.ndarray, spacing, seeds_kji: dict, model: Intensity
     timer = timer or StageTimer()
     bones = _labels_by_decade(seeds_kji)
     if not params.bones_first or len(bones) < 2 or len(bones) == len(seeds_kji):
-        return cmf_solve(ct, spacing, seeds_kji, model, params, timer, probability=probability,
-                         prior=_midline_prior(params, bones))
+        loose = None if detached is None else np.zeros(ct.shape, np.uint8)
+        result = cmf_solve(ct, spacing, seeds_kji, model, params, timer, probability=probability,
+                           prior=_midline_prior(params, bones), detached=loose)
+        if detached is not None:  # the pieces' fragment labels as their bones' decades
+            detached[:] = np.array([0] + [_decade(v) for v in range(1, 256)], np.uint8)[loose]
+        return result
     bone_seeds = {bone: np.concatenate([seeds_kji[label] for label in labels]) for bone, labels in bones.items()}
     # the stages' seconds add up over the bones and the fragments solves
     prior = _midline_prior(params, {bone: [bone] for bone in bones})
     bone_map, info = cmf_solve(ct, spacing, bone_seeds, model, params, timer, params.bone_seed_release_mm,
                                params.bone_competition, params.bone_fine_barriers, probability,
-                               params.bone_valley_hu, prior)
+                               params.bone_valley_hu, prior, detached)
     info = {"bones_" + k: v for k, v in info.items()}
     result = np.zeros(ct.shape, np.uint8)
     tissue = np.float32(model.soft_tissue[1])
-    flat_window = dataclasses.replace(params, distance_window_sd=0.0)
+    flat_window = dataclasses.replace(params, distance_window_sd=0.0, bone_coarse_max=False)
     for bone, labels in bones.items():
         mask = bone_map == bone
         if len(labels) == 1:
@@ -1135,13 +1157,14 @@ def _midline_prior(params: CMFParameters, labels_by_decade: dict):
 def cmf_solve(ct: np.ndarray, spacing, seeds_kji: dict, model: IntensityModel, params: CMFParameters,
               timer: StageTimer | None = None, release_mm: float | None = None, competition: float = 0.0,
               fine_barriers: bool = False, probability: np.ndarray | None = None,
-              valley_hu: float = 0.0, prior=None) -> tuple:
+              valley_hu: float = 0.0, prior=None, detached: np.ndarray | None = None) -> tuple:
     """One N-label CMF solve of all ``seeds_kji`` labels at once (``release_mm``: see
     :func:`seed_distances`; ``competition``: see :func:`seed_costs`; ``fine_barriers``: the coarse
     geodesic takes each block's dearest fine local cost, see ``fine`` in :func:`seed_distances`;
     ``probability``: :func:`data_probability` of ``ct``, if the caller has it; ``valley_hu``: see
     :func:`seed_distances`; ``prior(labels, spacing) -> {label: costs}``: costs that labels pay on top,
-    given the pointwise labelling, e.g. :func:`midline_costs`).
+    given the pointwise labelling, e.g. :func:`midline_costs`; ``detached``: see
+    :func:`keep_seeded_components`).
 
     Coarse to fine. On a grid of about ``coarse_mm`` the geodesic distances are computed and the
     N-label problem is solved wherever labels compete: every fragment whose T is within
@@ -1186,7 +1209,9 @@ def cmf_solve(ct: np.ndarray, spacing, seeds_kji: dict, model: IntensityModel, p
         else:
             fine_costs = distance_costs = seed_costs(arrival, params, competition)
     with timer.stage("coarse max-flow" if two_levels else "max-flow"):
-        costs = np.concatenate([coarse_probability[None], distance_costs])
+        background = _block_max(probability, factors) if two_levels and params.bone_coarse_max \
+            else coarse_probability
+        costs = np.concatenate([background[None], distance_costs])
         _hard_seeds(costs, coarse_hard)
         # start from the pointwise labelling, ties (far from every seed) going to the nearest seed
         nearest = np.where(np.isfinite(arrival), arrival, 1e30)
@@ -1225,7 +1250,7 @@ def cmf_solve(ct: np.ndarray, spacing, seeds_kji: dict, model: IntensityModel, p
         fine = coarse
     with timer.stage("labels"):
         result = values[fine]
-        keep_seeded_components(result, seeds_kji)
+        keep_seeded_components(result, seeds_kji, detached)
         if params.fill_cavities:
             fill_cavities(result, seeds_kji, spacing, params.closing_mm)
     return result, info
@@ -1502,10 +1527,11 @@ def segment(ct: sitk.Image, seeds: dict, method: str = "cmf", **options) -> Segm
             model = adapt_to_seeds(model, crop, local, spacing)
         with timer.stage("features"):  # D1 of the whole crop: the first solve's and the reclaim's
             probability = data_probability(crop, model, params)
-        labels, info = cmf_segment_array(crop, spacing, local, model, params, timer, probability)
+        detached = np.zeros(crop.shape, np.uint8) if params.reclaim_detached else None
+        labels, info = cmf_segment_array(crop, spacing, local, model, params, timer, probability, detached)
         if params.reclaim_mm:  # the thin plates and tips of bone the regulariser shaved off
             with timer.stage("reclaim"):
-                grow_rim(labels, probability > 0.5, spacing, params.reclaim_mm)
+                grow_rim(labels, probability > 0.5, spacing, params.reclaim_mm, detached)
         if params.rim_mm:
             with timer.stage("rim"):
                 grow_rim(labels, bone_probability(crop, model) > 0.5, spacing, params.rim_mm)

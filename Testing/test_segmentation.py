@@ -116,10 +116,13 @@ def test_keep_seeded_components_gives_orphans_to_the_fragment_they_touch():
     labels[1:4, 1:4, 7:10] = 12     # seeded 12
     labels[1:4, 1:4, 11] = 12       # orphan of 12 touching nothing
     seeds = {11: np.array([[2, 2, 1]]), 12: np.array([[2, 2, 8]])}
-    out = seg.keep_seeded_components(labels.copy(), seeds)
+    detached = np.zeros(labels.shape, np.uint8)
+    out = seg.keep_seeded_components(labels.copy(), seeds, detached)
     assert np.all(out[1:4, 1:4, 5:7] == 12)
     assert np.all(out[1:4, 1:4, 11] == 0)
     assert np.all(out[1:4, 1:4, 0:3] == 11)
+    # only the orphan that went to background is recorded, with the label it had
+    assert np.all(detached[1:4, 1:4, 11] == 12) and np.count_nonzero(detached) == 9
 
 
 def test_grow_rim_takes_a_free_surface_rim_but_not_a_gap_between_bones():
@@ -138,6 +141,21 @@ def test_grow_rim_takes_a_free_surface_rim_but_not_a_gap_between_bones():
     bone_like[3, 3, 16:19] = True        # a bone-like line leading away from 11: taken up to the reach only
     out = seg.grow_rim(labels.copy(), bone_like, (1.0, 1.0, 1.0), 2.0)
     assert out[3, 3, 17] == 11 and out[3, 3, 18] == 0 and out[3, 3, 19] == 0
+
+
+def test_grow_rim_gives_bone_that_two_bones_reach_to_the_bone_it_was_detached_from():
+    labels = np.zeros((7, 7, 20), np.uint8)
+    labels[2:5, 2:5, 2:8] = 1
+    labels[2:5, 2:5, 12:18] = 21
+    bone_like = np.zeros(labels.shape, bool)
+    bone_like[2:5, 2:5, 2:18] = True     # four voxels of missed bone between the two bones (x = 8-11)
+    prefer = np.zeros(labels.shape, np.uint8)
+    prefer[2:5, 2:5, 8:10] = 3           # the max-flow gave x = 8, 9 to the right innominate (decade 3)
+    out = seg.grow_rim(labels.copy(), bone_like, (1.0, 1.0, 1.0), 10.0, prefer)
+    assert np.all(out[2:5, 2:5, 8:10] == 21)   # nearer the sacrum, but detached from 21's bone
+    assert np.all(out[2:5, 2:5, 10:12] == 0)   # both reach it and nothing names one: it stays open
+    prefer[2, 2, 10] = 2                       # a bone that does not reach the voxel is no reason
+    assert seg.grow_rim(labels.copy(), bone_like, (1.0, 1.0, 1.0), 10.0, prefer)[2, 2, 10] == 0
 
 
 def test_grow_rim_splits_bone_between_fragments_of_one_bone_by_first_arrival():
@@ -168,7 +186,7 @@ def test_reclaim_gives_back_a_thin_plate_the_regulariser_shaved_off(phantom):
     ct_plate.CopyInformation(ct)
     truth_plate.CopyInformation(truth)
     scores = {}
-    for reclaim in (0.0, 6.0, None):  # None: the default reach (60 mm)
+    for reclaim in (0.0, 6.0, None):  # None: the default reach (120 mm)
         result = seg.segment(ct_plate, seeds, "cmf", **({} if reclaim is None else {"reclaim_mm": reclaim}))
         kept = np.mean(sitk.GetArrayFromImage(result.labels)[plate] == 11)
         scores[reclaim] = kept, metrics.evaluate(truth_plate, result.labels)["fragments"]

@@ -50,6 +50,38 @@ REAL_CT_DIR = REPO.parent / "shared" / "data" / "pelvic-fracture-ct"
 
 # Hand-written notes of past runs, newest first; the report carries them below its table.
 NOTES = """
+## 2026-12-21, session 24: a piece the bones stage cut loose goes back to its bone
+
+**Diagnosis (case_000's fragment 21, 39.5 mm).** The missed piece is 6.9 k voxels of wing, 53 mm across
+and up to 5.8 mm thick, P(bone) 1 throughout. The bones stage's max-flow gave it to the right
+innominate, but the connectivity rule (`keep_seeded_components`) took it away: it lay 12 mm from the
+bone's seeded component and touched no other label, so it went to background. The reclaim then stopped
+at its reach (60 mm in face steps) 1 mm short of it, and the sacrum reaches the same free bone.
+
+**Change.** `keep_seeded_components` records the pieces it sends to background (`detached`), and the
+reclaim gives bone that two bones reach to the one whose max-flow piece it was (`reclaim_detached`, on);
+the reach is 120 mm. On the 30 v5 cases and the real CTs (2 cores, two or three bench runs side by side):
+
+| | reach 60 mm (session 23) | **reach 120 mm + detached pieces (now the default)** |
+|---|---|---|
+| Dice, mean | 0.9655 | 0.9656 |
+| Hausdorff (mm), mean; median | 6.42; 3.16 | **6.22; 3.16** |
+| fragments better / worse by > 0.5 mm | | 1 / 0 (case_000's 21: 39.5 -> 12.7 mm) |
+| success; real CTs mean; min | 97%; 0.940; 0.812 | 97%; 0.940; 0.812 |
+| reclaim stage, s per case (mean) | 0.48 | 0.70 |
+
+The two parts were not measured apart.
+
+**Measured and not adopted: the coarse level's background paying a block's largest P(bone) instead of
+its mean** (`bone_coarse_max`, off; in the first run it applied to both stages). Both stages: the real
+CTs gain (mean 0.940 -> 0.954, real 001's sacrum 0.812 -> 0.845, its 11 0.923 -> 0.966) and case_001's
+lost plates come back (fragments 21 47.7 -> 3.0 mm, 11 32.3 -> 2.0), but fragments of one bone swap
+pieces in bilateral cases (case_020's 22 4.1 -> 22.8 mm, case_029's 12 5.7 -> 18.4, case_010's 22
+7.1 -> 17.7): 12 fragments better, 15 worse, mean 6.42 -> 6.37 mm. In the bones stage only (with the
+new reclaim): mean 6.20 mm, but 3 fragments better and 7 worse than session 23 (case_023's 22 4.1 ->
+11.6 mm), and real 001's fragments 11 and 12 fell to 0.733 and 0.691. A thin-plate phantom is unchanged
+by it: its fine level shaves the plate either way.
+
 ## 2026-12-21, session 23: the simulator's truth, and the reclaim by first arrival
 
 **The truth left out thin bone that its CT shows.** The sacrum's Hausdorff distance was 4.4-5.8 mm in 27
