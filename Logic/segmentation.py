@@ -1108,11 +1108,10 @@ def cmf_segment_array(ct: np.ndarray, spacing, seeds_kji: dict, model: Intensity
     timer = timer or StageTimer()
     bones = _labels_by_decade(seeds_kji)
     if not params.bones_first or len(bones) < 2 or len(bones) == len(seeds_kji):
-        loose = None if detached is None else np.zeros(ct.shape, np.uint8)
         result = cmf_solve(ct, spacing, seeds_kji, model, params, timer, probability=probability,
-                           prior=_midline_prior(params, bones), detached=loose)
+                           prior=_midline_prior(params, bones), detached=detached)
         if detached is not None:  # the pieces' fragment labels as their bones' decades
-            detached[:] = np.array([0] + [_decade(v) for v in range(1, 256)], np.uint8)[loose]
+            detached[:] = np.array([0] + [_decade(v) for v in range(1, 256)], np.uint8)[detached]
         return result
     bone_seeds = {bone: np.concatenate([seeds_kji[label] for label in labels]) for bone, labels in bones.items()}
     # the stages' seconds add up over the bones and the fragments solves
