@@ -56,7 +56,10 @@ front into the other's pubic ramus before that bone's own front arrives along it
 also pays for lying more than ``bone_midline_mm`` past the mid-sagittal plane, which is estimated from
 the pointwise labelling (:func:`midline_costs`; also when all labels are solved at once; session 21).
 Then each broken bone's fragments are separated inside that bone alone, under the window that stops at
-the trabecular mean (``bones_first``, :func:`cmf_segment_array`).
+the trabecular mean (``bones_first``, :func:`cmf_segment_array`), where the front also pays for the
+valley between two fragments' pressed cortices, each coarse block for its deepest fine one
+(``fragment_valleys``; session 25: clicks of two fragments at their contact otherwise left the regulariser
+to cut one of them off near its click).
 After the solve each label takes back the bone (by D1, partial-volume rule included) that it reaches
 within ``reclaim_mm`` (120 mm in face steps; :func:`grow_rim`): the thin plates and tips (a wing of the
 ilium, a spine of a fragment) that the regulariser shaved off, which set the Hausdorff distance of most
@@ -806,6 +809,7 @@ class CMFParameters:
     bone_fine_barriers: bool = True    # bones stage: a coarse voxel's geodesic cost is its dearest fine voxel's
     bone_valley_hu: float = 300.0      # bones stage: the geodesic also pays for valleys deeper than this (0: off)
     valley_scale_hu: float = 50.0      # ... exp((depth - bone_valley_hu) / this) more per mm (valley_depth)
+    fragment_valleys: bool = True      # fragments stage: the geodesic pays for valleys deeper than bone_valley_hu too
     bone_midline_mm: float = 5.0       # an innominate may cross the mid-sagittal plane this far free (0: off)
     midline_ramp_mm: float = 10.0      # ... then pays more over this many mm (midline_costs)
     contest_margin_mm: float = np.inf  # a fragment competes where its T is within this of the nearest's
@@ -895,7 +899,7 @@ def _block_repeat(array: np.ndarray, factors, shape) -> np.ndarray:
 
 def seed_distances(ct: np.ndarray, spacing, seeds_kji: dict, probability: np.ndarray, model: IntensityModel,
                    params: CMFParameters, stop: float = np.inf, release_mm: float | None = None,
-                   fine: tuple | None = None, valley_hu: float = 0.0) -> np.ndarray:
+                   fine: tuple | None = None, valley_hu: float = 0.0, fine_valleys: bool = False) -> np.ndarray:
     """Geodesic arrival times T_n (mm-equivalent) from each label's seeds, [label, z, y, x].
 
     The front moves within the bone-like voxels (``probability`` >= 0.1, one-voxel holes closed) with
@@ -910,7 +914,8 @@ def seed_distances(ct: np.ndarray, spacing, seeds_kji: dict, probability: np.nda
     click on its right innominate, 345 HU, reached one voxel within T < 80 mm at 1 mm, and the sacrum
     took the bone). ``fine`` = (CT, spacing, block factors): the CT of which
     ``ct`` is the block mean; each block's local cost is then its dearest fine voxel's, so that a gap or a
-    dense ridge thinner than a block stays a barrier. ``valley_hu`` > 0: the local cost is also
+    dense ridge thinner than a block stays a barrier - or, with ``fine_valleys``, only the valley term is
+    the block's largest fine one, the gradient term the block mean's. ``valley_hu`` > 0: the local cost is also
     multiplied by ``exp((d - valley_hu) / valley_scale_hu)`` where the :func:`valley_depth` d (of the CT
     up to the cortical mean + 2 SD) exceeds ``valley_hu``: the thin darker sheet where two cortices press
     together, which the window's top hides. ``inf`` where the front does not reach (or beyond ``stop``)."""
@@ -929,6 +934,12 @@ def seed_distances(ct: np.ndarray, spacing, seeds_kji: dict, probability: np.nda
             starts[label] = np.unique(np.concatenate([voxels, ball]), axis=0)
     if fine is None:
         exponent = _cost_exponent(ct, spacing, low, high, params, valley)
+    elif fine_valleys:  # block maxima of the gradient term too would make every block of a thin plate dear
+        fine_ct, fine_spacing, factors = fine
+        exponent = _cost_exponent(ct, spacing, low, high, params)
+        if valley is not None:
+            excess = _block_max(_valley_excess(fine_ct, fine_spacing, low, valley, params), factors)
+            exponent = np.minimum(exponent + excess, np.float32(params.max_edge))
     else:
         fine_ct, fine_spacing, factors = fine
         exponent = _block_max(_cost_exponent(fine_ct, fine_spacing, low, high, params, valley), factors)
@@ -948,10 +959,16 @@ def _cost_exponent(ct: np.ndarray, spacing, low: float, high: float, params: CMF
     gradient = gradient_magnitude(np.clip(ct, low, high), spacing, max(params.gradient_sigma_mm, 0.5 * max(spacing)))
     exponent = gradient / np.float32(params.distance_gradient_scale)
     if valley is not None:
-        top, threshold = valley
-        depth = valley_depth(ct, spacing, low, top)
-        exponent += np.maximum(depth - np.float32(threshold), 0) / np.float32(params.valley_scale_hu)
+        exponent += _valley_excess(ct, spacing, low, valley, params)
     return np.minimum(exponent, np.float32(params.max_edge))
+
+
+def _valley_excess(ct: np.ndarray, spacing, low: float, valley: tuple, params: CMFParameters) -> np.ndarray:
+    """(d - threshold) / ``valley_scale_hu`` where the :func:`valley_depth` d of ``ct`` clipped to [low, top]
+    exceeds the threshold, else 0 (``valley`` = (top HU, threshold HU))."""
+    top, threshold = valley
+    depth = valley_depth(ct, spacing, low, top)
+    return np.maximum(depth - np.float32(threshold), 0) / np.float32(params.valley_scale_hu)
 
 
 def valley_depth(ct: np.ndarray, spacing, low: float, high: float) -> np.ndarray:
@@ -1104,7 +1121,9 @@ def cmf_segment_array(ct: np.ndarray, spacing, seeds_kji: dict, model: Intensity
     seed starting its front from the bone within ``bone_seed_release_mm``; then each broken
     bone's fragments inside that bone alone (the CT outside it set to soft tissue), under the window that
     stops at the trabecular mean (``distance_window_sd`` = 0), where a contact between fragments of one
-    bone must not trap a front. Otherwise all labels at once (:func:`cmf_solve`)."""
+    bone must not trap a front; there, with ``fragment_valleys``, the front pays for the thin darker sheet
+    where two fragments' cortices press together (``bone_valley_hu``), each coarse block for its deepest
+    fine voxel's. Otherwise all labels at once (:func:`cmf_solve`)."""
     timer = timer or StageTimer()
     bones = _labels_by_decade(seeds_kji)
     if not params.bones_first or len(bones) < 2 or len(bones) == len(seeds_kji):
@@ -1123,6 +1142,7 @@ def cmf_segment_array(ct: np.ndarray, spacing, seeds_kji: dict, model: Intensity
     result = np.zeros(ct.shape, np.uint8)
     tissue = np.float32(model.soft_tissue[1])
     flat_window = dataclasses.replace(params, distance_window_sd=0.0, bone_coarse_max=False)
+    valleys = dict(valley_hu=params.bone_valley_hu, fine_valleys=True) if params.fragment_valleys else {}
     for bone, labels in bones.items():
         mask = bone_map == bone
         if len(labels) == 1:
@@ -1135,7 +1155,7 @@ def cmf_segment_array(ct: np.ndarray, spacing, seeds_kji: dict, model: Intensity
         inside = mask[box]
         fragments, fragment_info = cmf_solve(np.where(inside, ct[box], tissue), spacing,
                                              {label: seeds_kji[label] - start for label in labels}, model,
-                                             flat_window, timer)
+                                             flat_window, timer, **valleys)
         result[box][inside] = fragments[inside]
         info.update({f"bone_{bone}_" + k: v for k, v in fragment_info.items()})
     return result, info
@@ -1156,12 +1176,14 @@ def _midline_prior(params: CMFParameters, labels_by_decade: dict):
 def cmf_solve(ct: np.ndarray, spacing, seeds_kji: dict, model: IntensityModel, params: CMFParameters,
               timer: StageTimer | None = None, release_mm: float | None = None, competition: float = 0.0,
               fine_barriers: bool = False, probability: np.ndarray | None = None,
-              valley_hu: float = 0.0, prior=None, detached: np.ndarray | None = None) -> tuple:
+              valley_hu: float = 0.0, prior=None, detached: np.ndarray | None = None,
+              fine_valleys: bool = False) -> tuple:
     """One N-label CMF solve of all ``seeds_kji`` labels at once (``release_mm``: see
     :func:`seed_distances`; ``competition``: see :func:`seed_costs`; ``fine_barriers``: the coarse
     geodesic takes each block's dearest fine local cost, see ``fine`` in :func:`seed_distances`;
     ``probability``: :func:`data_probability` of ``ct``, if the caller has it; ``valley_hu``: see
-    :func:`seed_distances`; ``prior(labels, spacing) -> {label: costs}``: costs that labels pay on top,
+    :func:`seed_distances`; ``fine_valleys``: each coarse block pays for its deepest fine valley (see
+    ``fine_valleys`` in :func:`seed_distances`); ``prior(labels, spacing) -> {label: costs}``: costs that labels pay on top,
     given the pointwise labelling, e.g. :func:`midline_costs`; ``detached``: see
     :func:`keep_seeded_components`).
 
@@ -1195,8 +1217,8 @@ def cmf_solve(ct: np.ndarray, spacing, seeds_kji: dict, model: IntensityModel, p
         # thin gaps show, up to where D2 has saturated, for the costs
         arrival = seed_distances(coarse_ct, coarse_spacing, coarse_seeds, coarse_probability, model, params,
                                  release_mm=release_mm,
-                                 fine=(ct, spacing, factors) if two_levels and fine_barriers else None,
-                                 valley_hu=valley_hu)
+                                 fine=(ct, spacing, factors) if two_levels and (fine_barriers or fine_valleys) else None,
+                                 valley_hu=valley_hu, fine_valleys=fine_valleys and not fine_barriers)
         if two_levels and params.fine_geodesic:
             fine_costs = seed_costs(seed_distances(ct, spacing, seeds_kji, probability, model, params,
                                                    stop=4.0 * params.distance_scale_mm, release_mm=release_mm),

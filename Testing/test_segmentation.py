@@ -438,6 +438,44 @@ def test_the_bones_geodesic_pays_for_the_valley_between_pressed_cortices():
     assert arrival(valley, 0.0) == pytest.approx(arrival(ridge, 0.0), rel=0.05)
 
 
+def _pressed_fragments(valley_hu: float):
+    """A bar broken across x = 44 mm into fragments 11 and 12 whose cortices (1300 HU, 2 voxels) press
+    together there, a one-voxel sheet of ``valley_hu`` between them, beside an unbroken bar (the sacrum,
+    1); 1 mm voxels, 15 HU noise. Clicks: 11 at 4 mm from the contact, 12 at 36 mm, 1 in its middle.
+    Returns (ct, truth, seeds_kji)."""
+    ct = np.full((20, 36, 88), 40.0, np.float32)
+    truth = np.zeros(ct.shape, np.uint8)
+    ct[2:18, 2:18, 2:86] = 1300.0
+    ct[4:16, 4:16, 4:42] = ct[4:16, 4:16, 47:84] = 320.0
+    ct[2:18, 2:18, 44] = valley_hu
+    truth[2:18, 2:18, 2:44], truth[2:18, 2:18, 44:86] = 11, 12
+    ct[4:16, 22:34, 4:84] = 1300.0
+    ct[6:14, 24:32, 6:82] = 320.0
+    truth[4:16, 22:34, 4:84] = 1
+    ct += np.random.default_rng(0).normal(0, 15, ct.shape).astype(np.float32)
+    seeds = {11: np.array([[10, 10, 40]]), 12: np.array([[10, 10, 80]]), 1: np.array([[10, 28, 40]])}
+    return ct, truth, seeds
+
+
+def test_the_fragments_stage_cuts_where_two_cortices_press_together():
+    """Under the fragments stage's flat window the dense contact is invisible, so the geodesic alone would
+    split the bar near the midpoint between the clicks (x ~ 61 mm); with ``fragment_valleys`` the valley
+    between the pressed cortices, thinner than a coarse block, is a barrier and the cut is the contact.
+    A contact without a valley (one solid ridge) gives no such cue."""
+    model = seg.load_intensity_model()
+
+    def fragments(valley_hu, **options):
+        ct, truth, seeds = _pressed_fragments(valley_hu)
+        labels, _ = seg.cmf_segment_array(ct, (1.0, 1.0, 1.0), seeds, model, seg.CMFParameters(**options))
+        last_of_11 = int(np.flatnonzero(labels[10, 10] == 11).max())
+        return min(metrics.dice(labels == label, truth == label) for label in (11, 12)), last_of_11
+
+    dice, cut = fragments(650.0)
+    assert dice > 0.95 and abs(cut - 43) <= 4
+    assert abs(fragments(650.0, fragment_valleys=False)[1] - 43) > 10
+    assert abs(fragments(1300.0)[1] - 43) > 10
+
+
 def test_a_seed_on_dense_cortex_starts_its_front_from_the_bone_around_it():
     """Under the wide window a click on dense cortex would have to climb down into the trabecular bone;
     with ``release_mm`` its front starts from the bone under the window's top within that radius, so the

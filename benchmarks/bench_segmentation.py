@@ -50,6 +50,49 @@ REAL_CT_DIR = REPO.parent / "shared" / "data" / "pelvic-fracture-ct"
 
 # Hand-written notes of past runs, newest first; the report carries them below its table.
 NOTES = """
+## 2026-12-21, session 25: the fragments stage pays for the valley between pressed cortices
+
+**Diagnosis (case_014, the one failing case: 12 took 58 k voxels of 11).** Fragments 11 and 12 touch
+over only 33 voxels, and the simulated user's clicks of both lie at that contact, 10 mm apart. Under
+the fragments stage's flat window (the CT clipped at the trabecular mean) the contact is invisible, so
+both fronts reach 11's wing about equally late (T 137-159 mm, 12's slightly earlier); D2 has saturated
+there, and the regulariser cut 11 off just past its click, where the bone is narrowest.
+
+**Change.** The fragments stage's geodesic pays for the thin darker sheet where two cortices press
+together, with the bones stage's valley term (`bone_valley_hu` 300, `valley_scale_hu` 50). A valley one
+voxel thick vanishes in the coarse grid's block mean, so each coarse block pays for its deepest fine
+valley (`seed_distances(..., fine_valleys=True)`), while its gradient cost stays the block mean's
+(`fragment_valleys`, on). Test: a bar broken where its cortices press together, with clicks 4 mm and
+36 mm from the contact, is cut at the contact (the midpoint, 18 mm off, without the valley or without
+a valley in the CT).
+
+Four variants on the 30 v5 cases and the real CTs (2 cores, znver1; the three valley runs side by
+side, the default's run alone):
+
+| fragments stage | Dice, mean +- SD | Hausdorff (mm), mean +- SD; median | HD95 | success | better / worse than session 24 by > 0.5 mm | real CTs mean; min |
+|---|---|---|---|---|---|---|
+| session 24 (flat window) | 0.966 +- 0.032 | 6.22 +- 10.85; 3.16 | 1.87 | 97% | | 0.940; 0.812 |
+| **+ valley, each block's deepest (now the default)** | **0.968 +- 0.016** | **5.46 +- 6.87; 3.00** | **1.20** | **100%** | 13 / 4 | 0.940; 0.812 |
+| + valley of the block-mean CT | 0.966 | 6.82; 3.32 | | 100% | 9 / 7 | 0.940; 0.812 |
+| + valley and the gradient at each block's dearest | 0.966 | 6.24; 3.08 | | 100% | 8 / 22 | 0.940; 0.812 |
+| the bones stage's window, 3 mm release, fine barriers and valley | 0.936 (Dice only) | | | 83% | | not run |
+
+- **The default's gains:** case_014's 11 and 12 53.0 / 100.2 -> 2.2 / 2.8 mm (Dice 0.82 / 0.66 -> 0.97 /
+  0.97); case_017's 21 29.4 -> 26.0; small gains in cases 010, 026, 029.
+- **Its losses:** case_016's 21 and 22 7.0 / 6.1 -> 33.1 / 30.1 mm (Dice 0.96 -> 0.92 / 0.90: 22 takes
+  14 k voxels of 21; again both fragments' clicks lie at a contact, 9 mm apart, and a thin wing's two
+  cortices around its thin marrow look like a pressed contact); case_026's 11 15.9 -> 21.0; case_023's 11
+  3.6 -> 4.6.
+- **The gradient at each block's dearest fine voxel too** makes every block of thin bone dear: case_020's
+  22 4.1 -> 48.6 mm, case_004's 11 and 12 5.1 / 6.7 -> 19.8 / 22.4.
+- **The bones stage's wide window for fragments** was measured before (below); it still loses whole
+  fragments (case_026's 11 Dice 0.07, case_010's 21 0.003): fronts from clicks in thin, dense bone hardly
+  leave them.
+- **Time:** no cost. One warm process, cases 3, 14, 20, 7 interleaved: 26.6 s per case without the valley,
+  26.4 s with it (CPU 38.2 / 38.0). This machine is slower today than in session 22: v4's case_003 takes
+  22.7 s, where session 22 measured 16.1 s with the same code but for the reclaim; 3 x 3000^2 matrix
+  products take 10.4 s.
+- Unchanged: the real CTs (real 001's fatty sacrum 0.812), the bones stage.
 ## 2026-12-21, session 24: a piece the bones stage cut loose goes back to its bone
 
 **Diagnosis (case_000's fragment 21, 39.5 mm).** The missed piece is 6.9 k voxels of wing, 53 mm across
