@@ -915,8 +915,8 @@ def seed_distances(ct: np.ndarray, spacing, seeds_kji: dict, probability: np.nda
     took the bone). ``fine`` = (CT, spacing, block factors): the CT of which
     ``ct`` is the block mean; each block's local cost is then its dearest fine voxel's, so that a gap or a
     dense ridge thinner than a block stays a barrier - or, with ``fine_valleys``, only the valley term is
-    the block's largest fine one, the gradient term the block mean's. ``valley_hu`` > 0: the local cost is also
-    multiplied by ``exp((d - valley_hu) / valley_scale_hu)`` where the :func:`valley_depth` d (of the CT
+    the block's largest fine one, the gradient term the block mean's. ``valley_hu`` > 0: the local cost is
+    also multiplied by ``exp((d - valley_hu) / valley_scale_hu)`` where the :func:`valley_depth` d (of the CT
     up to the cortical mean + 2 SD) exceeds ``valley_hu``: the thin darker sheet where two cortices press
     together, which the window's top hides. ``inf`` where the front does not reach (or beyond ``stop``)."""
     low = model.soft_tissue[1]
@@ -1183,8 +1183,8 @@ def cmf_solve(ct: np.ndarray, spacing, seeds_kji: dict, model: IntensityModel, p
     geodesic takes each block's dearest fine local cost, see ``fine`` in :func:`seed_distances`;
     ``probability``: :func:`data_probability` of ``ct``, if the caller has it; ``valley_hu``: see
     :func:`seed_distances`; ``fine_valleys``: each coarse block pays for its deepest fine valley (see
-    ``fine_valleys`` in :func:`seed_distances`); ``prior(labels, spacing) -> {label: costs}``: costs that labels pay on top,
-    given the pointwise labelling, e.g. :func:`midline_costs`; ``detached``: see
+    ``fine_valleys`` in :func:`seed_distances`); ``prior(labels, spacing) -> {label: costs}``: costs that
+    labels pay on top, given the pointwise labelling, e.g. :func:`midline_costs`; ``detached``: see
     :func:`keep_seeded_components`).
 
     Coarse to fine. On a grid of about ``coarse_mm`` the geodesic distances are computed and the
@@ -1217,8 +1217,8 @@ def cmf_solve(ct: np.ndarray, spacing, seeds_kji: dict, model: IntensityModel, p
         # thin gaps show, up to where D2 has saturated, for the costs
         arrival = seed_distances(coarse_ct, coarse_spacing, coarse_seeds, coarse_probability, model, params,
                                  release_mm=release_mm,
-                                 fine=(ct, spacing, factors) if two_levels and (fine_barriers or fine_valleys) else None,
-                                 valley_hu=valley_hu, fine_valleys=fine_valleys and not fine_barriers)
+                                 fine=(ct, spacing, factors) if two_levels and (fine_barriers or fine_valleys)
+                                 else None, valley_hu=valley_hu, fine_valleys=fine_valleys and not fine_barriers)
         if two_levels and params.fine_geodesic:
             fine_costs = seed_costs(seed_distances(ct, spacing, seeds_kji, probability, model, params,
                                                    stop=4.0 * params.distance_scale_mm, release_mm=release_mm),
