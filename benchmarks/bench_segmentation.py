@@ -88,10 +88,10 @@ side, the default's run alone):
 - **The bones stage's wide window for fragments** was measured before (below); it still loses whole
   fragments (case_026's 11 Dice 0.07, case_010's 21 0.003): fronts from clicks in thin, dense bone hardly
   leave them.
-- **Time:** no cost. One warm process, cases 3, 14, 20, 7 interleaved: 26.6 s per case without the valley,
-  26.4 s with it (CPU 38.2 / 38.0). This machine is slower today than in session 22: v4's case_003 takes
-  22.7 s, where session 22 measured 16.1 s with the same code but for the reclaim; 3 x 3000^2 matrix
-  products take 10.4 s.
+- **Time,** one warm process, the valley term off and on interleaved: later in the day, cases 3, 14, 20, 7,
+  0, 12: 13.3 / 14.3 s per case (CPU 19.1 / 20.5); earlier, while this machine ran 1.7x slower (3 x
+  3000^2 matrix products 10.4 s against 6.1; v4's case_003 22.7 s where session 22 measured 16.1), cases
+  3, 14, 20, 7: 26.6 / 26.4 s. The default's bench run (table above) was made in the slow spell: 26.6 s.
 - Unchanged: the real CTs (real 001's fatty sacrum 0.812), the bones stage.
 ## 2026-12-21, session 24: a piece the bones stage cut loose goes back to its bone
 
