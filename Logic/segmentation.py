@@ -934,15 +934,15 @@ def seed_distances(ct: np.ndarray, spacing, seeds_kji: dict, probability: np.nda
             starts[label] = np.unique(np.concatenate([voxels, ball]), axis=0)
     if fine is None:
         exponent = _cost_exponent(ct, spacing, low, high, params, valley)
-    elif fine_valleys:  # block maxima of the gradient term too would make every block of a thin plate dear
-        fine_ct, fine_spacing, factors = fine
-        exponent = _cost_exponent(ct, spacing, low, high, params)
-        if valley is not None:
-            excess = _block_max(_valley_excess(fine_ct, fine_spacing, low, valley, params), factors)
-            exponent = np.minimum(exponent + excess, np.float32(params.max_edge))
     else:
         fine_ct, fine_spacing, factors = fine
-        exponent = _block_max(_cost_exponent(fine_ct, fine_spacing, low, high, params, valley), factors)
+        if not fine_valleys:
+            exponent = _block_max(_cost_exponent(fine_ct, fine_spacing, low, high, params, valley), factors)
+        else:  # block maxima of the gradient term too would make every block of a thin plate dear
+            exponent = _cost_exponent(ct, spacing, low, high, params)
+            if valley is not None:
+                excess = _block_max(_valley_excess(fine_ct, fine_spacing, low, valley, params), factors)
+                exponent = np.minimum(exponent + excess, np.float32(params.max_edge))
     domain = ndimage.binary_closing(probability >= 0.1, np.ones((3, 3, 3), bool), border_value=0)
     domain |= probability >= 0.1
     for voxels in seeds_kji.values():
@@ -1548,7 +1548,7 @@ def segment(ct: sitk.Image, seeds: dict, method: str = "cmf", **options) -> Segm
             model = adapt_to_seeds(model, crop, local, spacing)
         with timer.stage("features"):  # D1 of the whole crop: the first solve's and the reclaim's
             probability = data_probability(crop, model, params)
-        detached = np.zeros(crop.shape, np.uint8) if params.reclaim_detached else None
+        detached = np.zeros(crop.shape, np.uint8) if params.reclaim_mm and params.reclaim_detached else None
         labels, info = cmf_segment_array(crop, spacing, local, model, params, timer, probability, detached)
         if params.reclaim_mm:  # the thin plates and tips of bone the regulariser shaved off
             with timer.stage("reclaim"):

@@ -400,14 +400,16 @@ def test_a_gap_thinner_than_a_coarse_voxel_stays_a_barrier_with_fine_barriers():
     assert jump((ct, (1.0, 1.0, 1.0), factors)) > 2.5 * jump(None)
 
 
-def _pressed_cortices(valley_hu: float = 650.0):
+def _pressed_cortices(valley_hu: float = 650.0, length: int = 44):
     """Two trabecular blocks (320 HU) with cortices (1300 HU, 2 voxels) pressed together: the merged ridge
-    holds one voxel of ``valley_hu`` where the two cortices meet; muscle (40 HU) around, 1 mm voxels."""
-    ct = np.full((20, 20, 44), 40.0, np.float32)
-    ct[2:18, 2:18, 2:42] = 1300.0
-    ct[4:16, 4:16, 4:20] = 320.0
-    ct[4:16, 4:16, 25:40] = 320.0
-    ct[2:18, 2:18, 22] = valley_hu
+    holds one voxel of ``valley_hu`` where the two cortices meet, at x = ``length`` / 2; muscle (40 HU)
+    around, 1 mm voxels, ``length`` along x."""
+    contact = length // 2
+    ct = np.full((20, 20, length), 40.0, np.float32)
+    ct[2:18, 2:18, 2:length - 2] = 1300.0
+    ct[4:16, 4:16, 4:contact - 2] = 320.0
+    ct[4:16, 4:16, contact + 3:length - 4] = 320.0
+    ct[2:18, 2:18, contact] = valley_hu
     return ct
 
 
@@ -443,11 +445,8 @@ def _pressed_fragments(valley_hu: float):
     together there, a one-voxel sheet of ``valley_hu`` between them, beside an unbroken bar (the sacrum,
     1); 1 mm voxels, 15 HU noise. Clicks: 11 at 4 mm from the contact, 12 at 36 mm, 1 in its middle.
     Returns (ct, truth, seeds_kji)."""
-    ct = np.full((20, 36, 88), 40.0, np.float32)
+    ct = np.concatenate([_pressed_cortices(valley_hu, 88), np.full((20, 16, 88), 40.0, np.float32)], axis=1)
     truth = np.zeros(ct.shape, np.uint8)
-    ct[2:18, 2:18, 2:86] = 1300.0
-    ct[4:16, 4:16, 4:42] = ct[4:16, 4:16, 47:84] = 320.0
-    ct[2:18, 2:18, 44] = valley_hu
     truth[2:18, 2:18, 2:44], truth[2:18, 2:18, 44:86] = 11, 12
     ct[4:16, 22:34, 4:84] = 1300.0
     ct[6:14, 24:32, 6:82] = 320.0
