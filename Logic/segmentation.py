@@ -54,12 +54,16 @@ so the bones stage's local cost also grows with the :func:`valley_depth` (``bone
 ``valley_scale_hu``; session 20). At the symphysis a click next to the contact lets one innominate's
 front into the other's pubic ramus before that bone's own front arrives along it, so each innominate
 also pays for lying more than ``bone_midline_mm`` past the mid-sagittal plane, which is estimated from
-the pointwise labelling (:func:`midline_costs`; also when all labels are solved at once; session 21).
+the pointwise labelling (:func:`midline_costs`; also when all labels are solved at once; session 21);
+where it pays, it takes no piece cut loose from the other's seeds either (:func:`keep_seeded_components`;
+session 26).
 Then each broken bone's fragments are separated inside that bone alone, under the window that stops at
 the trabecular mean (``bones_first``, :func:`cmf_segment_array`), where the front also pays for the
 valley between two fragments' pressed cortices, each coarse block for its deepest fine one
 (``fragment_valleys``; session 25: clicks of two fragments at their contact otherwise left the regulariser
-to cut one of them off near its click).
+to cut one of them off near its click), counted only where bone goes on 3 mm past it along the axis it
+dips across (``fragment_valley_solid_mm``; session 26): the marrow of a thin wing, darker than the wing's
+two cortices, is no contact.
 After the solve each label takes back the bone (by D1, partial-volume rule included) that it reaches
 within ``reclaim_mm`` (120 mm in face steps; :func:`grow_rim`): the thin plates and tips (a wing of the
 ilium, a spine of a fragment) that the regulariser shaved off, which set the Hausdorff distance of most
@@ -82,7 +86,8 @@ lines), and where the CT looks like soft tissue inside the coarse bone. Each lab
 where it is a candidate; its known neighbours enter as boundary terms. Iterations stop when the flow
 residual stops falling; they run as compiled loops (numba) over label-nodes, edges and voxels, shared
 out among the cores. Each label then keeps the pieces connected to its seeds (an orphan joins the
-fragment it touches most) and its enclosed cavities (marrow) are filled.
+fragment it touches most, unless the midline prior bars that one there) and its enclosed cavities
+(marrow) are filled.
 
 **Region-grow (baseline, Fornaro et al. 2010).** Adaptive (Otsu) threshold of cortical bone in the region
 of interest, region growing of trabecular bone from it (HU above a threshold adapted to the seeds'
@@ -657,11 +662,16 @@ def _face_neighbours(mask: np.ndarray) -> np.ndarray:
 
 # --- post-processing ----------------------------------------------------------------------------
 
-def keep_seeded_components(labels: np.ndarray, seeds_kji: dict, detached: np.ndarray | None = None) -> np.ndarray:
+def keep_seeded_components(labels: np.ndarray, seeds_kji: dict, detached: np.ndarray | None = None,
+                           barred: dict | None = None) -> np.ndarray:
     """Each label keeps only its face-connected pieces that hold one of its seeds; an orphan piece goes to
-    the fragment it shares most faces with, or to background if it touches none (in place, returned).
+    the label it shares most faces with, or to background if it touches none (in place, returned).
+    ``barred``: {label: bool array of labels' shape}, where that label takes no orphan (one that lies
+    mostly there): beyond the mid-sagittal plane for an innominate, where case_001's right pubic body,
+    cut loose from its bone, went to the left innominate it was pressed on.
     ``detached``: if given (labels' shape), receives the label of each orphan that went to background."""
     faces = ndimage.generate_binary_structure(3, 1)
+    barred = barred or {}
     for _ in range(3):  # an orphan can touch another orphan; three passes settle every real case
         changed = False
         for label, voxels in seeds_kji.items():
@@ -676,10 +686,11 @@ def keep_seeded_components(labels: np.ndarray, seeds_kji: dict, detached: np.nda
             seeded = set(pieces[tuple(local[inside].T)].tolist()) - {0}
             for piece in set(range(1, count + 1)) - seeded:
                 orphan = pieces == piece
-                ring = labels[box][_face_neighbours(orphan) & ~orphan]
-                ring = ring[(ring != 0) & (ring != label)]
-                labels[box][orphan] = np.bincount(ring).argmax() if len(ring) else 0
-                if detached is not None and not len(ring):
+                values, shared = np.unique(labels[box][_face_neighbours(orphan) & ~orphan], return_counts=True)
+                takers = {v: n for v, n in zip(values.tolist(), shared.tolist()) if v not in (0, label)
+                          and not (v in barred and np.mean(barred[v][box][orphan]) > 0.5)}
+                labels[box][orphan] = max(takers, key=takers.get) if takers else 0
+                if detached is not None and not takers:
                     detached[box][orphan] = label
                 changed = True
         if not changed:
@@ -810,6 +821,7 @@ class CMFParameters:
     bone_valley_hu: float = 300.0      # bones stage: the geodesic also pays for valleys deeper than this (0: off)
     valley_scale_hu: float = 50.0      # ... exp((depth - bone_valley_hu) / this) more per mm (valley_depth)
     fragment_valleys: bool = True      # fragments stage: the geodesic pays for valleys deeper than bone_valley_hu too
+    fragment_valley_solid_mm: float = 3.0  # ... where bone goes on this far past the valley (0: anywhere; valley_depth)
     bone_midline_mm: float = 5.0       # an innominate may cross the mid-sagittal plane this far free (0: off)
     midline_ramp_mm: float = 10.0      # ... then pays more over this many mm (midline_costs)
     contest_margin_mm: float = np.inf  # a fragment competes where its T is within this of the nearest's
@@ -899,7 +911,8 @@ def _block_repeat(array: np.ndarray, factors, shape) -> np.ndarray:
 
 def seed_distances(ct: np.ndarray, spacing, seeds_kji: dict, probability: np.ndarray, model: IntensityModel,
                    params: CMFParameters, stop: float = np.inf, release_mm: float | None = None,
-                   fine: tuple | None = None, valley_hu: float = 0.0, fine_valleys: bool = False) -> np.ndarray:
+                   fine: tuple | None = None, valley_hu: float = 0.0, fine_valleys: bool = False,
+                   valley_solid_mm: float = 0.0) -> np.ndarray:
     """Geodesic arrival times T_n (mm-equivalent) from each label's seeds, [label, z, y, x].
 
     The front moves within the bone-like voxels (``probability`` >= 0.1, one-voxel holes closed) with
@@ -917,11 +930,12 @@ def seed_distances(ct: np.ndarray, spacing, seeds_kji: dict, probability: np.nda
     dense ridge thinner than a block stays a barrier - or, with ``fine_valleys``, only the valley term is
     the block's largest fine one, the gradient term the block mean's. ``valley_hu`` > 0: the local cost is
     also multiplied by ``exp((d - valley_hu) / valley_scale_hu)`` where the :func:`valley_depth` d (of the CT
-    up to the cortical mean + 2 SD) exceeds ``valley_hu``: the thin darker sheet where two cortices press
-    together, which the window's top hides. ``inf`` where the front does not reach (or beyond ``stop``)."""
+    up to the cortical mean + 2 SD; with bone going on ``valley_solid_mm`` past it, if > 0) exceeds
+    ``valley_hu``: the thin darker sheet where two cortices press together, which the window's top hides.
+    ``inf`` where the front does not reach (or beyond ``stop``)."""
     low = model.soft_tissue[1]
     _, cortical_mean, cortical_sd = model.cortical
-    valley = (cortical_mean + 2.0 * cortical_sd, valley_hu) if valley_hu > 0 else None
+    valley = (cortical_mean + 2.0 * cortical_sd, valley_hu, valley_solid_mm) if valley_hu > 0 else None
     high = model.trabecular[1] + params.distance_window_sd * model.trabecular[2]
     starts = dict(seeds_kji)
     if release_mm is None:
@@ -954,8 +968,7 @@ def seed_distances(ct: np.ndarray, spacing, seeds_kji: dict, probability: np.nda
 def _cost_exponent(ct: np.ndarray, spacing, low: float, high: float, params: CMFParameters,
                    valley: tuple | None = None) -> np.ndarray:
     """|grad I_w| / s_w of the geodesic's local cost exp(.), I_w = ``ct`` clipped to [low, high], capped at
-    ``max_edge``; with ``valley`` = (top HU, threshold HU) also + (d - threshold) / ``valley_scale_hu``
-    where the :func:`valley_depth` d of ``ct`` clipped to [low, top] exceeds the threshold."""
+    ``max_edge``; with ``valley`` (see :func:`_valley_excess`) also + its valley excess."""
     gradient = gradient_magnitude(np.clip(ct, low, high), spacing, max(params.gradient_sigma_mm, 0.5 * max(spacing)))
     exponent = gradient / np.float32(params.distance_gradient_scale)
     if valley is not None:
@@ -965,22 +978,38 @@ def _cost_exponent(ct: np.ndarray, spacing, low: float, high: float, params: CMF
 
 def _valley_excess(ct: np.ndarray, spacing, low: float, valley: tuple, params: CMFParameters) -> np.ndarray:
     """(d - threshold) / ``valley_scale_hu`` where the :func:`valley_depth` d of ``ct`` clipped to [low, top]
-    exceeds the threshold, else 0 (``valley`` = (top HU, threshold HU))."""
-    top, threshold = valley
-    depth = valley_depth(ct, spacing, low, top)
+    (counted where bone goes on ``solid_mm`` past the valley, if > 0) exceeds the threshold, else 0
+    (``valley`` = (top HU, threshold HU, solid_mm))."""
+    top, threshold, solid_mm = valley
+    depth = valley_depth(ct, spacing, low, top, solid_mm)
     return np.maximum(depth - np.float32(threshold), 0) / np.float32(params.valley_scale_hu)
 
 
-def valley_depth(ct: np.ndarray, spacing, low: float, high: float) -> np.ndarray:
+def valley_depth(ct: np.ndarray, spacing, low: float, high: float, solid_mm: float = 0.0) -> np.ndarray:
     """How far (HU) each voxel of ``ct`` (clipped to [low, high]) lies below its surroundings within about
     1 mm: the grey closing minus the image (black top-hat, a box of 2 round(1 mm / h) + 1 voxels per axis).
     High in a sheet thinner than the box and darker than both its sides - a joint space, or the
     partial-volume valley where two cortices press together (about 600 HU between cortices of 1300 in the
     simulator's contacts) - and near 0 inside trabecular bone (its 99th percentile ~330 HU there) and
-    along a plain edge."""
+    along a plain edge.
+
+    ``solid_mm`` > 0: the depth along each axis alone (a closing by a segment), counted only where the
+    voxels within ``solid_mm`` along that axis are all bone (more than ``low`` + 150 HU): the sheet between
+    two pressed fragments has bone on both sides, the marrow of a thin plate, darker than the plate's two
+    cortices across it, soft tissue just past them."""
     clipped = np.clip(ct, low, high).astype(np.float32)
     radius = [max(1, int(round(1.0 / h))) for h in np.asarray(spacing, float)[::-1]]
-    return box_extreme(box_extreme(clipped, radius, maximum=True), radius, maximum=False) - clipped
+    if solid_mm <= 0:
+        return box_extreme(box_extreme(clipped, radius, maximum=True), radius, maximum=False) - clipped
+    bone = (clipped > np.float32(low + 150.0)).astype(np.float32)
+    depth = np.zeros_like(clipped)
+    for axis, h in enumerate(np.asarray(spacing, float)[::-1]):
+        along, reach = [0, 0, 0], [0, 0, 0]
+        along[axis], reach[axis] = radius[axis], max(1, int(round(solid_mm / h)))
+        closed = box_extreme(box_extreme(clipped, along, maximum=True), along, maximum=False)
+        solid = box_extreme(bone, reach, maximum=False) > 0
+        depth = np.maximum(depth, np.where(solid, closed - clipped, 0))
+    return depth
 
 
 def box_extreme(array: np.ndarray, radius_zyx, maximum: bool) -> np.ndarray:
@@ -1122,8 +1151,9 @@ def cmf_segment_array(ct: np.ndarray, spacing, seeds_kji: dict, model: Intensity
     bone's fragments inside that bone alone (the CT outside it set to soft tissue), under the window that
     stops at the trabecular mean (``distance_window_sd`` = 0), where a contact between fragments of one
     bone must not trap a front; there, with ``fragment_valleys``, the front pays for the thin darker sheet
-    where two fragments' cortices press together (``bone_valley_hu``), each coarse block for its deepest
-    fine voxel's. Otherwise all labels at once (:func:`cmf_solve`)."""
+    where two fragments' cortices press together (``bone_valley_hu``) and bone goes on past it
+    (``fragment_valley_solid_mm``), each coarse block for its deepest fine voxel's. Otherwise all labels
+    at once (:func:`cmf_solve`)."""
     timer = timer or StageTimer()
     bones = _labels_by_decade(seeds_kji)
     if not params.bones_first or len(bones) < 2 or len(bones) == len(seeds_kji):
@@ -1142,7 +1172,8 @@ def cmf_segment_array(ct: np.ndarray, spacing, seeds_kji: dict, model: Intensity
     result = np.zeros(ct.shape, np.uint8)
     tissue = np.float32(model.soft_tissue[1])
     flat_window = dataclasses.replace(params, distance_window_sd=0.0, bone_coarse_max=False)
-    valleys = dict(valley_hu=params.bone_valley_hu, fine_valleys=True) if params.fragment_valleys else {}
+    valleys = dict(valley_hu=params.bone_valley_hu, fine_valleys=True,
+                   valley_solid_mm=params.fragment_valley_solid_mm) if params.fragment_valleys else {}
     for bone, labels in bones.items():
         mask = bone_map == bone
         if len(labels) == 1:
@@ -1177,15 +1208,16 @@ def cmf_solve(ct: np.ndarray, spacing, seeds_kji: dict, model: IntensityModel, p
               timer: StageTimer | None = None, release_mm: float | None = None, competition: float = 0.0,
               fine_barriers: bool = False, probability: np.ndarray | None = None,
               valley_hu: float = 0.0, prior=None, detached: np.ndarray | None = None,
-              fine_valleys: bool = False) -> tuple:
+              fine_valleys: bool = False, valley_solid_mm: float = 0.0) -> tuple:
     """One N-label CMF solve of all ``seeds_kji`` labels at once (``release_mm``: see
     :func:`seed_distances`; ``competition``: see :func:`seed_costs`; ``fine_barriers``: the coarse
     geodesic takes each block's dearest fine local cost, see ``fine`` in :func:`seed_distances`;
-    ``probability``: :func:`data_probability` of ``ct``, if the caller has it; ``valley_hu``: see
-    :func:`seed_distances`; ``fine_valleys``: each coarse block pays for its deepest fine valley (see
-    ``fine_valleys`` in :func:`seed_distances`); ``prior(labels, spacing) -> {label: costs}``: costs that
-    labels pay on top, given the pointwise labelling, e.g. :func:`midline_costs`; ``detached``: see
-    :func:`keep_seeded_components`).
+    ``probability``: :func:`data_probability` of ``ct``, if the caller has it; ``valley_hu`` and
+    ``valley_solid_mm``: see :func:`seed_distances`; ``fine_valleys``: each coarse block pays for its
+    deepest fine valley (see ``fine_valleys`` in :func:`seed_distances`); ``prior(labels, spacing) ->
+    {label: costs}``: costs that labels pay on top, given the pointwise labelling, e.g.
+    :func:`midline_costs` - where they pay, they take no orphan piece either (``barred`` of
+    :func:`keep_seeded_components`); ``detached``: see :func:`keep_seeded_components`).
 
     Coarse to fine. On a grid of about ``coarse_mm`` the geodesic distances are computed and the
     N-label problem is solved wherever labels compete: every fragment whose T is within
@@ -1218,7 +1250,8 @@ def cmf_solve(ct: np.ndarray, spacing, seeds_kji: dict, model: IntensityModel, p
         arrival = seed_distances(coarse_ct, coarse_spacing, coarse_seeds, coarse_probability, model, params,
                                  release_mm=release_mm,
                                  fine=(ct, spacing, factors) if two_levels and (fine_barriers or fine_valleys)
-                                 else None, valley_hu=valley_hu, fine_valleys=fine_valleys and not fine_barriers)
+                                 else None, valley_hu=valley_hu, fine_valleys=fine_valleys and not fine_barriers,
+                                 valley_solid_mm=valley_solid_mm)
         if two_levels and params.fine_geodesic:
             fine_costs = seed_costs(seed_distances(ct, spacing, seeds_kji, probability, model, params,
                                                    stop=4.0 * params.distance_scale_mm, release_mm=release_mm),
@@ -1238,10 +1271,12 @@ def cmf_solve(ct: np.ndarray, spacing, seeds_kji: dict, model: IntensityModel, p
         nearest = np.where(np.isfinite(arrival), arrival, 1e30)
         tie_break = np.concatenate([np.zeros_like(costs[:1]), 1e-3 * nearest / (nearest + 1e3)])
         initial = np.argmin(costs + tie_break, axis=0).astype(np.uint8)
+        barred = {}
         if prior is not None:
             for label, extra in prior(values[initial], coarse_spacing).items():
                 i = int(np.flatnonzero(values == label)[0])
                 costs[i] += extra
+                barred[label] = _block_repeat(extra > 0, factors, ct.shape) if two_levels else extra > 0
                 if two_levels and fine_costs is None:  # the fine level looks the coarse costs up
                     distance_costs[i - 1] += extra
                 elif two_levels:
@@ -1271,7 +1306,7 @@ def cmf_solve(ct: np.ndarray, spacing, seeds_kji: dict, model: IntensityModel, p
         fine = coarse
     with timer.stage("labels"):
         result = values[fine]
-        keep_seeded_components(result, seeds_kji, detached)
+        keep_seeded_components(result, seeds_kji, detached, barred)
         if params.fill_cavities:
             fill_cavities(result, seeds_kji, spacing, params.closing_mm)
     return result, info

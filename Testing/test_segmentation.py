@@ -125,6 +125,21 @@ def test_keep_seeded_components_gives_orphans_to_the_fragment_they_touch():
     assert np.all(detached[1:4, 1:4, 11] == 12) and np.count_nonzero(detached) == 9
 
 
+def test_keep_seeded_components_gives_no_orphan_to_a_label_where_it_is_barred():
+    labels = np.zeros((5, 5, 12), np.uint8)
+    labels[1:4, 1:4, 0:3] = 21      # seeded piece of 21 (right innominate)
+    labels[1:4, 1:4, 5:7] = 21      # orphan of 21 pressed on 11 (the left innominate) only
+    labels[1:4, 1:4, 7:10] = 11     # seeded 11
+    seeds = {21: np.array([[2, 2, 1]]), 11: np.array([[2, 2, 8]])}
+    assert np.all(seg.keep_seeded_components(labels.copy(), seeds)[1:4, 1:4, 5:7] == 11)
+    right_of_midline = np.zeros(labels.shape, bool)
+    right_of_midline[..., :7] = True  # 11 may not take bone there
+    detached = np.zeros(labels.shape, np.uint8)
+    out = seg.keep_seeded_components(labels.copy(), seeds, detached, barred={11: right_of_midline})
+    assert np.all(out[1:4, 1:4, 5:7] == 0) and np.all(detached[1:4, 1:4, 5:7] == 21)
+    assert np.count_nonzero(out == 11) == 27 and np.count_nonzero(out == 21) == 27
+
+
 def test_grow_rim_takes_a_free_surface_rim_but_not_a_gap_between_bones():
     labels = np.zeros((7, 7, 20), np.uint8)
     labels[2:5, 2:5, 2:8] = 1
@@ -420,6 +435,19 @@ def test_valley_depth_is_high_where_two_cortices_meet_and_nil_in_bone_and_along_
     assert depth[10, 10, 10] == 0 and depth[10, 10, 32] == 0  # trabecular interiors
     assert depth[10, 10, 3] == 0 and depth[10, 10, 4] == 0  # the cortex / trabecular step
     assert depth[10, 10, 1] == 0  # the bone surface
+
+
+def test_valley_depth_with_solid_bone_keeps_the_contact_and_drops_a_thin_plates_marrow():
+    ct = _pressed_cortices()
+    plate = np.full((20, 20, 20), 40.0, np.float32)  # 4 voxels thick across y: cortex, 2 of marrow, cortex
+    plate[2:18, 8:12, 2:18] = 1300.0
+    plate[2:18, 9:11, 2:18] = 500.0
+    plate = ndimage.gaussian_filter(plate, 0.6)  # the scanner's blur: the cortex spreads a halo
+    contact = seg.valley_depth(ct, (1.0, 1.0, 1.0), 40.0, 1400.0, solid_mm=3.0)
+    assert contact[10, 10, 22] == pytest.approx(1300.0 - 650.0)
+    marrow = (10, 9, 10)
+    assert seg.valley_depth(plate, (1.0, 1.0, 1.0), 40.0, 1400.0)[marrow] > 300.0  # the box top-hat: a valley
+    assert seg.valley_depth(plate, (1.0, 1.0, 1.0), 40.0, 1400.0, solid_mm=3.0)[marrow] == 0
 
 
 def test_the_bones_geodesic_pays_for_the_valley_between_pressed_cortices():

@@ -50,6 +50,56 @@ REAL_CT_DIR = REPO.parent / "shared" / "data" / "pelvic-fracture-ct"
 
 # Hand-written notes of past runs, newest first; the report carries them below its table.
 NOTES = """
+## 2026-12-21, session 26: no orphan across the midline; a thin wing's marrow is no contact
+
+**Diagnosis 1 (case_001: 11 and 21 at 32.3 / 47.7 mm).** The bones stage's max-flow had given the right
+pubic body (3 k voxels, up to 30 mm right of the mid-sagittal plane) to the right innominate, as its T
+said (median 20.6 k against the left's 29.0 k), but cut it loose from that bone's seeds through the
+thin inferior ramus; the connectivity rule then handed the orphan to the label it touched most, the
+left innominate across the symphysis. **Change:** where the midline prior makes a label pay, that label
+takes no orphan either (`keep_seeded_components(..., barred)`; an orphan lying mostly there goes to
+background, recorded as detached, and the reclaim gives it back to its bone). Refusing every orphan to
+another bone (measured first) broke real 001 (21: 0.915 -> 0.849): there the bones stage had given
+230 k voxels of its right innominate to the sacrum, cut loose from the sacrum's seeds, with the sacrum's
+T the smallest there (2.1 k against 2.5 k), and the old rule's hand-over to the right innominate it
+touches is what mends it; the midline rule leaves that alone.
+
+**Diagnosis 2 (case_016: 21 and 22 at 33.1 / 30.1 mm since session 25's valley term).** Both fragments'
+clicks lie at their contact, 9 mm apart, and 22 took 14 k voxels of 21's thin wing: the black top-hat
+(a 3 x 3 x 3 box) also finds the wing's marrow, a sheet darker than the two cortices across it. **Change:**
+in the fragments stage a valley counts only where bone (> soft tissue + 150 HU) goes on 3 mm past it
+along the axis it dips across, the depth taken along each axis alone (`valley_depth(..., solid_mm)`,
+`fragment_valley_solid_mm` 3): two pressed fragments have bone on both sides of their contact, the wing
+soft tissue just past its cortices (with the scanner's blur a 2 mm reach still counted the cortex's halo
+as bone). Tests: an orphan is refused where its taker is barred; the solid rule keeps the pressed
+contact's valley and drops the marrow of a blurred 4-voxel plate.
+
+30 v5 cases and the real CTs, 2 cores (znver1), each run alone unless said:
+
+| | Dice, mean +- SD | Hausdorff (mm), mean +- SD; median | HD95 (mm) | fragments over 10 / 20 mm | better / worse than session 25 by > 0.5 mm | real CTs mean; min |
+|---|---|---|---|---|---|---|
+| session 25 (re-run today: identical) | 0.968 +- 0.016 | 5.46 +- 6.87; 3.00 | 1.20 | 15 / 7 | | 0.940; 0.812 |
+| any orphan refused to another bone | (only case_001 changed) | | | | | 0.932; 0.812 (real 001's 21 0.849) |
+| that, and the solid rule in both stages (run beside others) | 0.968 | 4.91 +- 4.71; 3.08 | 1.14 | | 4 / 16 | not run |
+| **the midline rule, and the solid rule in the fragments stage (now the default)** | **0.969 +- 0.014** | **4.66 +- 4.39; 3.00** | **1.10** | **11 / 3** | **4 / 7** | **0.940; 0.812** |
+
+- **Gains:** case_001's 11 and 21 32.3 / 47.7 -> 2.0 / 9.1 mm (Dice 0.973 / 0.961 -> 0.980 / 0.967);
+  case_016's 21 and 22 33.1 / 30.1 -> 7.0 / 6.1 (Dice 0.924 / 0.895 -> 0.962 / 0.965), session 24's
+  figures; case_014, which the valley term mended in session 25, keeps 2.2 / 2.8 mm.
+- **Losses,** all under 1.5 mm: case_026's 12 13.5 -> 14.8, case_010's 21 and 22 (+0.7, +0.8), case_023's
+  11 and 12 (+0.6 each), case_022's 23 and case_019's 11 (+0.5).
+- **The solid rule in the bones stage too** lost at the sacroiliac joints and the symphysis (case_027's 11
+  7.0 -> 15.9, case_012's 21 19.4 -> 24.4, case_021's 1 and 22 +4): there a joint space between two
+  thin plates of bone is what the valley term must see.
+- **Time:** the bench run averaged 20.4 s wall (29.0 s CPU) per case, against 23.7 (30.6) for this
+  morning's re-run of session 25's code, which had dev scripts beside it for part of its run.
+  In one warm process, cases 3, 14, 20 and 7 with the solid rule off and on interleaved: 23.2 / 25.6 s
+  wall (33.7 / 36.9 CPU), while the machine ran 1.6x slower than usual (3 x 3000^2 matrix products 10.0 s
+  against 6.1); the geodesic stage, the only one the rule touches, took 4.3-5.5 s either way, and the
+  difference lies in stages it does not touch (the max-flow's), i.e. in the machine's speed.
+- **Region-grow re-run on v5** (first time since session 14's older cases): Dice 0.676 +- 0.265, success
+  10%, real CTs 0.744 / 0.379, 11.7 s per case; session 14 measured 0.658 and 10% on the older cases.
+
 ## 2026-12-21, session 25: the fragments stage pays for the valley between pressed cortices
 
 **Diagnosis (case_014, the one failing case: 12 took 58 k voxels of 11).** Fragments 11 and 12 touch
