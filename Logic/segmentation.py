@@ -999,16 +999,19 @@ def valley_depth(ct: np.ndarray, spacing, low: float, high: float, solid_mm: flo
     cortices across it, soft tissue just past them."""
     clipped = np.clip(ct, low, high).astype(np.float32)
     radius = [max(1, int(round(1.0 / h))) for h in np.asarray(spacing, float)[::-1]]
+
+    def closing(radius_zyx):  # grey closing by the box of these radii (0: that axis left out)
+        return box_extreme(box_extreme(clipped, radius_zyx, maximum=True), radius_zyx, maximum=False)
+
     if solid_mm <= 0:
-        return box_extreme(box_extreme(clipped, radius, maximum=True), radius, maximum=False) - clipped
+        return closing(radius) - clipped
     bone = (clipped > np.float32(low + 150.0)).astype(np.float32)
     depth = np.zeros_like(clipped)
     for axis, h in enumerate(np.asarray(spacing, float)[::-1]):
         along, reach = [0, 0, 0], [0, 0, 0]
         along[axis], reach[axis] = radius[axis], max(1, int(round(solid_mm / h)))
-        closed = box_extreme(box_extreme(clipped, along, maximum=True), along, maximum=False)
         solid = box_extreme(bone, reach, maximum=False) > 0
-        depth = np.maximum(depth, np.where(solid, closed - clipped, 0))
+        depth = np.maximum(depth, np.where(solid, closing(along) - clipped, 0))
     return depth
 
 
@@ -1276,7 +1279,7 @@ def cmf_solve(ct: np.ndarray, spacing, seeds_kji: dict, model: IntensityModel, p
             for label, extra in prior(values[initial], coarse_spacing).items():
                 i = int(np.flatnonzero(values == label)[0])
                 costs[i] += extra
-                barred[label] = _block_repeat(extra > 0, factors, ct.shape) if two_levels else extra > 0
+                barred[label] = _block_repeat(extra > 0, factors, ct.shape)
                 if two_levels and fine_costs is None:  # the fine level looks the coarse costs up
                     distance_costs[i - 1] += extra
                 elif two_levels:
