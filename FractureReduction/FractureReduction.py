@@ -134,11 +134,13 @@ def plan_rows(fragments: list[dict], labels: sitk.Image) -> list[list[str]]:
     return rows
 
 
-def run_segmentation(ct: sitk.Image, seeds: dict, method: str = "cmf", rim_mm: float = 0.0) -> sitk.Image:
-    """The fragments' label map: ``fracture_reduction.logic.segmentation.segment``, as the CLI
-    (``rim_mm``: ``segment --rim``)."""
+def run_segmentation(ct: sitk.Image, seeds: dict, method: str = "cmf", rim_mm: float = 0.0) -> tuple:
+    """``(label map, warnings)`` of the fragments: ``fracture_reduction.logic.segmentation.segment``, as
+    the CLI (``rim_mm``: ``segment --rim``); the warnings name what the user should check (a fragment
+    that kept little more than its seeds, a click another fragment overruled)."""
     from fracture_reduction.logic import segmentation
-    return segmentation.segment(ct, seeds, method, **({"rim_mm": rim_mm} if rim_mm else {})).labels
+    result = segmentation.segment(ct, seeds, method, **({"rim_mm": rim_mm} if rim_mm else {}))
+    return result.labels, list(result.info["warnings"])
 
 
 def run_planning(labels: sitk.Image, template_path, method: str = "adaptive") -> list[dict]:
@@ -330,9 +332,12 @@ class FractureReductionWidget(ScriptedLoadableModuleWidget, VTKObservationMixin)
         p = self._parameterNode
 
         def segment():
-            p.segmentation = self.logic.segment(p.ctVolume, [p.seeds], p.segmentationMethod, p.segmentation,
-                                                p.segmentationRimMm)
-            return f"{p.segmentation.GetSegmentation().GetNumberOfSegments()} fragments"
+            p.segmentation, warnings = self.logic.segment(p.ctVolume, [p.seeds], p.segmentationMethod,
+                                                          p.segmentation, p.segmentationRimMm)
+            if warnings:
+                slicer.util.warningDisplay("\n\n".join(warnings), windowTitle="Segmentation: check these")
+            count = p.segmentation.GetSegmentation().GetNumberOfSegments()
+            return f"{count} fragments" + (f", {len(warnings)} warning(s)" if warnings else "")
         self._run("Segment", segment)
 
     def onPlan(self):
@@ -409,10 +414,12 @@ class FractureReductionLogic(ScriptedLoadableModuleLogic):
 
     def segment(self, ctNode, markupsNodes, method: str = "cmf", segmentationNode=None, rimMm: float = 0.0):
         """Segment the CT from the seeds; fills (or creates) a segmentation node, one segment per
-        fragment named "fragment N" (``rimMm``: see :func:`run_segmentation`)."""
+        fragment named "fragment N" (``rimMm``: see :func:`run_segmentation`). Returns (the node, the
+        segmentation's warnings)."""
         from fracture_reduction.widgets.plan_view import fragment_colors
         ct = sitkUtils.PullVolumeFromSlicer(ctNode)
-        labels = run_segmentation(ct, seeds_from_control_points(self.controlPoints(markupsNodes)), method, rimMm)
+        labels, warnings = run_segmentation(ct, seeds_from_control_points(self.controlPoints(markupsNodes)),
+                                            method, rimMm)
         labelmapNode = sitkUtils.PushVolumeToSlicer(labels, None, "fragments", "vtkMRMLLabelMapVolumeNode")
         if segmentationNode is None:
             segmentationNode = slicer.mrmlScene.AddNewNodeByClass("vtkMRMLSegmentationNode", "Fragments")
@@ -427,7 +434,7 @@ class FractureReductionLogic(ScriptedLoadableModuleLogic):
             segment.SetName(f"fragment {segment.GetLabelValue()}")
             segment.SetColor(*rgb(colors[segment.GetLabelValue()]))
         segmentationNode.CreateClosedSurfaceRepresentation()
-        return segmentationNode
+        return segmentationNode, warnings
 
     def plan(self, segmentationNode, ctNode, templatePath, method: str = "adaptive"):
         """Plan the reduction. Makes per fragment a transform node "plan N" (the motion to the planned
@@ -548,7 +555,7 @@ class FractureReductionTest(ScriptedLoadableModuleTest):
         for label, index in ((21, (17, 24, 20)), (11, (47, 24, 20))):
             lps = np.array(ct.TransformIndexToPhysicalPoint(index))
             seeds.AddControlPoint(vtk.vtkVector3d(*ras_lps_points(lps)[0]), str(label))
-        segmentation = FractureReductionLogic().segment(ctNode, [seeds], "region-grow")
+        segmentation, _ = FractureReductionLogic().segment(ctNode, [seeds], "region-grow")
         labels = FractureReductionLogic.labelsFromSegmentation(segmentation, ctNode)
         array = sitk.GetArrayFromImage(labels)
         self.assertEqual(sorted(int(v) for v in np.unique(array) if v), [11, 21])

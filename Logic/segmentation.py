@@ -89,6 +89,12 @@ out among the cores. Each label then keeps the pieces connected to its seeds (an
 fragment it touches most, unless the midline prior bars that one there) and its enclosed cavities
 (marrow) are filled.
 
+The result reports what the user should check (``info["warnings"]``): a label under ``SPECK_ML``, and a
+click whose own label holds less than half the labelled bone within 2 mm of it (:func:`overruled_clicks`):
+its neighbour took the bone around it, which happens where two fragments press together without an image
+gap and the clicks on both sides lie close to the contact (session 27: 3 of the benchmark's 350 clicks,
+all in the two cases where such a swap sets a fragment's Hausdorff distance above 15 mm).
+
 **Region-grow (baseline, Fornaro et al. 2010).** Adaptive (Otsu) threshold of cortical bone in the region
 of interest, region growing of trabecular bone from it (HU above a threshold adapted to the seeds'
 surroundings, connected to the cortex), hole filling, then graph-cut separation of the fragments from one
@@ -122,6 +128,8 @@ from .timing import StageTimer
 
 log = logging.getLogger(__name__)
 SPECK_ML = 1.0  # a label smaller than this is reported: its seeds did not claim their fragment
+OVERRULED_RADIUS_MM = 2.0  # a click is reported when its label holds less than OVERRULED_SHARE ...
+OVERRULED_SHARE = 0.5      # ... of the labelled voxels this close to it (overruled_clicks)
 
 METHODS = ("cmf", "region-grow")
 AIR_HU = -500.0
@@ -696,6 +704,26 @@ def keep_seeded_components(labels: np.ndarray, seeds_kji: dict, detached: np.nda
         if not changed:
             break
     return labels
+
+
+def overruled_clicks(labels: np.ndarray, seeds_kji: dict, spacing, radius_mm: float = OVERRULED_RADIUS_MM,
+                     share: float = OVERRULED_SHARE) -> list[dict]:
+    """The clicks whose own label holds less than ``share`` of the labelled voxels within ``radius_mm``
+    of them: another label took the bone around the click, which then keeps little more than the click
+    itself (two fragments pressed together where the image shows no gap, clicked close on both sides).
+    Returns ``[{"label", "voxel" (the click's [z, y, x]), "share", "taker" (the label that holds most
+    there)}]``, in the order of ``seeds_kji``."""
+    found = []
+    for label, voxels in seeds_kji.items():
+        for voxel in np.asarray(voxels).reshape(-1, 3):
+            around = labels[tuple(_ball_around(voxel, radius_mm, spacing, labels.shape).T)]
+            around = around[around > 0]
+            own = float(np.mean(around == label)) if around.size else 1.0
+            if own < share:
+                others = around[around != label]
+                found.append({"label": int(label), "voxel": voxel.tolist(), "share": own,
+                              "taker": int(np.bincount(others).argmax())})
+    return found
 
 
 def grow_rim(labels: np.ndarray, bone_like: np.ndarray, spacing, reach_mm: float,
@@ -1543,7 +1571,7 @@ def _graph_cut(ct: np.ndarray, bone: np.ndarray, seeds_kji: dict, low_hu: float,
 class SegmentationResult:
     """``labels``: uint8 label map on the CT's grid (seed labels, 0 background); ``seconds``: wall-clock
     time per stage; ``info``: region of interest, band size, solver iterations, voxels and mL per label,
-    ``warnings`` (labels under ``SPECK_ML``)."""
+    ``warnings`` (labels under ``SPECK_ML``, clicks another label overruled: :func:`overruled_clicks`)."""
     labels: sitk.Image
     seconds: dict
     info: dict
@@ -1607,6 +1635,13 @@ def segment(ct: sitk.Image, seeds: dict, method: str = "cmf", **options) -> Segm
         warnings = [f"label {label}: only {ml:.2f} mL, little more than its seeds (its bone went to "
                     f"another label or is not bone-like); add seeds deeper inside the fragment"
                     for label, ml in volume_ml.items() if ml < SPECK_ML]
+        for click in overruled_clicks(labels, local, spacing):
+            index = [int(v + part.start) for v, part in zip(click["voxel"], roi)][::-1]
+            where = ", ".join(f"{v:.1f}" for v in ct.TransformIndexToPhysicalPoint(index))
+            warnings.append(f"label {click['label']}: the click at LPS [{where}] mm kept "
+                            f"{click['share']:.0%} of the bone within {OVERRULED_RADIUS_MM:g} mm, label "
+                            f"{click['taker']} took the rest; if that is wrong, add clicks on both sides of "
+                            f"the contact, farther from it")
         for warning in warnings:
             log.warning(warning)
         full = np.zeros(array.shape, np.uint8)

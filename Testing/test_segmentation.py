@@ -140,6 +140,38 @@ def test_keep_seeded_components_gives_no_orphan_to_a_label_where_it_is_barred():
     assert np.count_nonzero(out == 11) == 27 and np.count_nonzero(out == 21) == 27
 
 
+def test_overruled_clicks_names_the_click_whose_bone_another_label_took():
+    labels = np.zeros((9, 9, 20), np.uint8)
+    labels[..., :10] = 11
+    labels[..., 10:] = 12
+    labels[4, 4, 5] = 12                 # a click of 12 kept only its own voxel inside 11's bone
+    seeds = {11: np.array([[4, 4, 2], [4, 4, 9]]),  # deep inside, and one voxel from the contact
+             12: np.array([[4, 4, 5], [4, 4, 15]])}
+    found = seg.overruled_clicks(labels, seeds, (1.0, 1.0, 1.0), radius_mm=2.0)
+    assert len(found) == 1
+    assert found[0]["label"] == 12 and found[0]["voxel"] == [4, 4, 5] and found[0]["taker"] == 11
+    assert found[0]["share"] == pytest.approx(1 / 33)  # one of the ball's 33 voxels (radius 2 voxels)
+    assert seg.overruled_clicks(labels, seeds, (1.0, 1.0, 1.0), radius_mm=2.0, share=1 / 34) == []
+
+
+def test_segment_reports_an_overruled_click_at_its_point(phantom, monkeypatch):
+    ct, _, seeds = phantom
+    label = min(seeds)
+    point = np.asarray(seeds[label], float).reshape(-1, 3)[0]
+    centre = ct.TransformIndexToPhysicalPoint(ct.TransformPhysicalPointToIndex(point.tolist()))
+
+    def first_click_overruled(labels, seeds_kji, spacing):
+        return [{"label": label, "voxel": seeds_kji[label][0].tolist(), "share": 0.04, "taker": 99}]
+
+    monkeypatch.setattr(seg, "overruled_clicks", first_click_overruled)
+    warnings = seg.segment(ct, {label: point[None], **{k: v for k, v in seeds.items() if k != label}},
+                           "cmf").info["warnings"]
+    where = ", ".join(f"{v:.1f}" for v in centre)
+    assert warnings == [f"label {label}: the click at LPS [{where}] mm kept 4% of the bone within 2 mm, label 99 "
+                        f"took the rest; if that is wrong, add clicks on both sides of the contact, farther "
+                        f"from it"]
+
+
 def test_grow_rim_takes_a_free_surface_rim_but_not_a_gap_between_bones():
     labels = np.zeros((7, 7, 20), np.uint8)
     labels[2:5, 2:5, 2:8] = 1

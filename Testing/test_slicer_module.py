@@ -79,7 +79,8 @@ def test_segmentation_of_a_small_case_through_the_module_helpers(module, demo):
     # the seeds as a Slicer markups node would hand them over: RAS world positions
     points = [(str(label), "seeds", module.ras_lps_points(p)[0])
               for label, group in io.read_seeds(folder / "case" / "seeds.mrk.json").items() for p in group]
-    labels = module.run_segmentation(ct, module.seeds_from_control_points(points), "cmf")
+    labels, warnings = module.run_segmentation(ct, module.seeds_from_control_points(points), "cmf")
+    assert warnings == []  # every fragment claimed its bone, and no click was overruled
     found, expected = sitk.GetArrayFromImage(labels), sitk.GetArrayFromImage(truth["preop"])
     for label in BONES:
         overlap = 2 * np.sum((found == label) & (expected == label)) / (np.sum(found == label) + np.sum(expected == label))

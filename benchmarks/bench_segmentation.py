@@ -50,6 +50,42 @@ REAL_CT_DIR = REPO.parent / "shared" / "data" / "pelvic-fracture-ct"
 
 # Hand-written notes of past runs, newest first; the report carries them below its table.
 NOTES = """
+## 2026-12-21, session 27: a click another label overruled is reported; two levers measured, not adopted
+
+**Where the large swaps within one bone come from (case_026's 11 at 21.0 mm, 12 at 14.8; case_014's 22
+at 15.7; case_017's 21 at 26.0).** The worst voxel of each is a tip of bone left to background, but the
+piece behind it (2.3-6.4 k voxels, median 650-720 HU, 1-2 voxels deep) went to the touching fragment of
+the same bone. In case_026 a click of 11 and a click of 12 lie 3 voxels apart at the contact, with no
+valley between them: on the coarse grid T_11 and T_12 differ by 3-6 mm over the whole of 11's plate
+(T ~ 30-50 mm), so D2 differs by ~0.02 there and the regulariser places the cut; 11 kept only its
+click's voxel. This is the limit named in session 4 (Eq. 1 with these terms does not separate fragments
+that touch without an image gap).
+
+**Built: the result names such a click** (`overruled_clicks`, `info["warnings"]`, on stderr from the
+command line): a click whose own label holds less than half the labelled voxels within 2 mm of it, with
+its LPS point and the label that took the bone. Measured on session 26's labels of the 30 v5 cases
+(350 clicks): the own share is 0.03, 0.03 and 0.08 for three clicks (case_014's 22, case_026's 11 twice,
+the two cases whose swap sets a fragment above 15 mm) and at least 0.67 for every other click; no click
+of real CT 001 is flagged. The segmentation itself is unchanged (labels identical).
+
+**Measured and not adopted:**
+- The competition term in the fragments stage too (`seed_costs`' w, 0.25 and 0.5; the bones stage has
+  0.5): on the first 12 cases case_005's 21 / 22 went 9.1 / 6.4 -> 29.4 / 21.2 mm and case_011's 12
+  1.7 -> 11.8 (w = 0.25); stopped there. Nor does it mend the overruled cases (w = 0.5 / 1.0 on 014 and
+  026: 026's 11 21.0 -> 19.7 / 20.0 but 12 14.8 -> 19.1 / 18.5; 014's 22 15.7 -> 13.7 / 13.3, 21 12.8 ->
+  14.7 / 16.6, 11 and 12 to 49 and 96 mm).
+- Bone that two bones reach going to the first to arrive in the reclaim (`grow_rim`; it stays background
+  unless the detached record names a bone), on the labels before the reclaim of all 30 cases: mean HD
+  4.655 -> 4.818 mm as is (case_001's 11 2.0 -> 32.6 mm: the left innominate reaches the right pubic
+  body first); 4.619 when an innominate may not take it more than 5 mm past the mid-sagittal plane
+  (`midline_costs`), 4.584 at 0 mm (better: case_001's 21 9.1 -> 2.4, case_012's 21 19.4 -> 9.7,
+  case_027's 11 7.0 -> 6.1; worse: case_001's 11 2.0 -> 8.7, case_029's 21 9.0 -> 9.9), 4.600 / 4.610
+  when the first must also lead by 5 / 10 face steps. Dice +0.0002. A gain of 0.07 mm for a second
+  midline rule; left for now.
+- The typical fragment's 3 mm: the sacrum's worst voxel lies inside both masks in 17 of the 30 cases
+  ("boundary", 2.2-3.7 mm). In case_001 (at [139, 183, 150], 3.0 mm) the truth leaves out a notch 3
+  voxels deep of 290-650 HU under the cortex, which the segmentation fills; the other 16 not inspected.
+
 ## 2026-12-21, session 26: no orphan across the midline; a thin wing's marrow is no contact
 
 **Diagnosis 1 (case_001: 11 and 21 at 32.3 / 47.7 mm).** The bones stage's max-flow had given the right
@@ -1032,10 +1068,10 @@ def run_case(ct: sitk.Image, truth: sitk.Image, seeds: dict, method: str, save=N
     from fracture_reduction.logic.errors import InputError
     from fracture_reduction.logic.segmentation import segment
     wall, cpu = time.perf_counter(), time.process_time()
-    error = None
+    error, warnings = None, []
     try:
         result = segment(ct, seeds, method, **options)
-        labels, stages = result.labels, result.seconds
+        labels, stages, warnings = result.labels, result.seconds, result.info["warnings"]
     except InputError as failure:  # e.g. a label that comes out empty: the case fails, every fragment scores 0
         error, stages = str(failure), {}
         labels = sitk.Image(truth.GetSize(), sitk.sitkUInt8)
@@ -1045,7 +1081,7 @@ def run_case(ct: sitk.Image, truth: sitk.Image, seeds: dict, method: str, save=N
         Path(save).parent.mkdir(parents=True, exist_ok=True)
         io.write_image(save, labels, overwrite=True)
     scores = metrics.evaluate(truth, labels)
-    return {"method": method, "wall_s": wall, "cpu_s": cpu, "stages": stages, "error": error,
+    return {"method": method, "wall_s": wall, "cpu_s": cpu, "stages": stages, "error": error, "warnings": warnings,
             "fragments": scores["fragments"], "success": scores["success"] and error is None}, labels
 
 
