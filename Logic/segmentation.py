@@ -113,6 +113,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import logging
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numba
@@ -354,16 +355,20 @@ def gradient_magnitude(array: np.ndarray, spacing, sigma_mm: float = 1.0) -> np.
     spacing_zyx = np.asarray(spacing, float)[::-1]
     sigma = sigma_mm / spacing_zyx  # voxels
     values = np.asarray(array, np.float32)
-    total = np.zeros(values.shape, np.float32)
-    for axis, h in enumerate(spacing_zyx):
+
+    def squared_derivative(axis):
         radius = int(4.0 * sigma[axis] + 0.5)  # scipy's kernel radius at truncate = 4
         slope = ndimage.gaussian_filter1d(np.arange(2.0 * radius + 1), sigma[axis], order=1)[radius]
         order = [0, 0, 0]
         order[axis] = 1
         # scipy's separable filters cost two thirds of ITK's recursive Gaussian derivatives here
         derivative = ndimage.gaussian_filter(values, sigma, order=order, output=np.float32)
-        total += (derivative / np.float32(h * slope)) ** 2
-    return np.sqrt(total)
+        return (derivative / np.float32(spacing_zyx[axis] * slope)) ** 2
+
+    # scipy's filters release the GIL: the three axes run on the cores at once
+    with ThreadPoolExecutor(min(3, numba.config.NUMBA_NUM_THREADS)) as pool:
+        first, second, third = pool.map(squared_derivative, range(3))
+    return np.sqrt(first + second + third)
 
 
 def edge_weight(gradient: np.ndarray, scale_hu_per_mm: float) -> np.ndarray:
