@@ -75,8 +75,8 @@ under 50 mL came to rest 0.52 deg away without it, 0.37 with it (benchmark notes
 Run time: splatting and the GO sum are compiled loops (numba) over the population's candidates, shared
 out among the cores (``NUMBA_NUM_THREADS``; the study's workers set it to their share of the cores).
 Independent searches (the views' geometries, a body's searches by each similarity) run at once on
-that many threads (:func:`_concurrently`), each with its own random generator, so the results are
-those of running them one after the other. A
+that many threads (:func:`~fracture_reduction.logic.parallel.concurrently`), each with its own random
+generator, so the results are those of running them one after the other. A
 ray cannot tell apart the voxels along it, so where the views share a depth axis the voxel blocks are
 longer along it (``depth_block``): half the samples at the finest level.
 
@@ -91,9 +91,8 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
-from functools import cache, cached_property, partial
+from functools import cached_property, partial
 from pathlib import Path
 
 import numba
@@ -107,6 +106,7 @@ from fracture_reduction.logic.geometry import (anatomical_terms, apply_transform
                                                 face_erosion, index_to_physical_matrix, invert, partial_volume_rim,
                                                 rigid_matrix, transform_error)
 from fracture_reduction.logic.optimise import cma_minimise
+from fracture_reduction.logic.parallel import concurrently
 from fracture_reduction.logic.planning import check_label_map
 from fracture_reduction.logic.projection import CArmGeometry, bin_pixels, hu_to_attenuation, line_integrals
 from fracture_reduction.logic.simulation.anatomy import SACRUM, bone_of_fragment, centroids
@@ -1079,9 +1079,9 @@ def _prepare_views(pyramids, geometries, level: Level, settings, tissues, moving
                    hidden=()) -> list[FixedView | None]:
     """:func:`prepare_view` of every view (``pyramids``: :func:`image_pyramid`) at ``level``, at once,
     with its :class:`TissueDRR` (``tissues``, or None) as background."""
-    return _concurrently([partial(prepare_view, pyramid[level.downsample], geometries[k], level, settings, moving,
-                                  poses, still, hidden, **_tissue_arguments(tissues, k, geometries[k], level))
-                          for k, pyramid in enumerate(pyramids)])
+    return concurrently([partial(prepare_view, pyramid[level.downsample], geometries[k], level, settings, moving,
+                                 poses, still, hidden, **_tissue_arguments(tissues, k, geometries[k], level))
+                         for k, pyramid in enumerate(pyramids)])
 
 
 def _fit_tissue_scales(tissues, fixed_views) -> None:
@@ -1111,8 +1111,8 @@ def solve_geometries(sample: Sampler, pyramids, nominal: list[CArmGeometry], ref
             return None
         with timer.stage("soft tissue DRRs"):
             center = sample(reference, settings.levels[-1].sample_mm).centroid
-            return _concurrently([partial(TissueDRR.cast, tissue, g, settings.tissue_downsample, center)
-                                  for g in geometries])
+            return concurrently([partial(TissueDRR.cast, tissue, g, settings.tissue_downsample, center)
+                                 for g in geometries])
     if settings.known_geometry:
         level = settings.levels[-1]
         tissues = cast()
@@ -1135,9 +1135,9 @@ def solve_geometries(sample: Sampler, pyramids, nominal: list[CArmGeometry], ref
                 (level.sigma_mm, level.sigma_deg)
             search = settings.geometry_search_at(number)
             searched = replace(level, max_generations=search.generations or level.max_generations)
-            solved = _concurrently([partial(solve_rigid, [fixed], body, identity, searched, settings, *sigma,
-                                            settings.seed + 10 * k + number + 1000 * start, measure=search.similarity)
-                                    for k, fixed in enumerate(fixed_views) for start in range(search.starts)])
+            solved = concurrently([partial(solve_rigid, [fixed], body, identity, searched, settings, *sigma,
+                                           settings.seed + 10 * k + number + 1000 * start, measure=search.similarity)
+                                   for k, fixed in enumerate(fixed_views) for start in range(search.starts)])
             for k, fixed in enumerate(fixed_views):
                 pose, _, _ = max(solved[k * search.starts:(k + 1) * search.starts], key=lambda found: found[1])
                 # the bodies did not move: the C-arm did, by the inverse
@@ -1226,9 +1226,9 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
                         search = replace(level, max_generations=max(level.max_generations,
                                                                     settings.small_fragment_generations))
                         runs.append((searches[0], *settings.small_fragment_sigma, seed + index + 500))
-                    solved = _concurrently([partial(solve_rigid, fixed, [bodies[index]], poses[index][None], search,
-                                                    settings, sigma_mm, sigma_deg, run_seed, bound, obstacles, measure)
-                                            for measure, sigma_mm, sigma_deg, run_seed in runs])
+                    solved = concurrently([partial(solve_rigid, fixed, [bodies[index]], poses[index][None], search,
+                                                   settings, sigma_mm, sigma_deg, run_seed, bound, obstacles, measure)
+                                           for measure, sigma_mm, sigma_deg, run_seed in runs])
                     found = np.stack([pose for pose, _, _ in solved])
                     projections = [view.projection() for view in fixed]
                     values = _score(fixed, [bodies[index]], found, projections, settings.chunk,
@@ -1249,24 +1249,6 @@ def register(labels: sitk.Image, views: list[tuple[np.ndarray, CArmGeometry]], r
             result.reliable[label] = False
     result.seconds = dict(timer.seconds, total=timer.total)
     return result
-
-
-@cache
-def _threads(count: int) -> ThreadPoolExecutor:
-    return ThreadPoolExecutor(count, thread_name_prefix="registration")
-
-
-def _concurrently(jobs: list) -> list:
-    """The results of calling each of ``jobs`` (callables without arguments), in their order, run at
-    once on as many threads as the process has cores for numba (``NUMBA_NUM_THREADS``). They must be
-    independent, writing nothing another reads: a search with its own seed and generator
-    (:func:`optimise.cma_minimise`), or one view's preparation, tissue cast or overlay. The compiled
-    loops run without the GIL, so one search's kernels fill the cores while another's CMA-ES update
-    runs in Python (benchmark notes, session 19: 11.05 -> 9.97 s a registration, the same results)."""
-    count = min(len(jobs), numba.config.NUMBA_NUM_THREADS)
-    if count <= 1:
-        return [job() for job in jobs]
-    return [future.result() for future in [_threads(count).submit(job) for job in jobs]]
 
 
 def _depth(labels: sitk.Image, geometries: list[CArmGeometry], settings: RegistrationSettings):
@@ -1562,8 +1544,8 @@ def register_files(labels_path, views, out_dir, plan_dir=None, ct_path=None, ove
         def write_overlay(name, image, geometry):
             _write_png(folder / f"overlay_{name}.png", overlay_image(image, geometry, bodies, result.poses, planned,
                                                                    level))
-        _concurrently([partial(write_overlay, name, image, geometry)
-                       for (name, image, _), geometry in zip(loaded, result.geometries)])
+        concurrently([partial(write_overlay, name, image, geometry)
+                      for (name, image, _), geometry in zip(loaded, result.geometries)])
         record["overlays"] = [f"overlay_{name}.png" for name, _, _ in loaded]
         record["seconds"] = round(time.perf_counter() - started, 3)
         io.write_json(folder / "registration.json", record)

@@ -113,7 +113,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import logging
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numba
@@ -124,6 +123,7 @@ from scipy import ndimage
 from . import io
 from .errors import InputError
 from .geometry import bounding_box, physical_to_continuous_index
+from .parallel import concurrently
 from .simulation.anatomy import FRAGMENT_BASE, LEFT_INNOMINATE, RIGHT_INNOMINATE
 from .timing import StageTimer
 
@@ -366,8 +366,7 @@ def gradient_magnitude(array: np.ndarray, spacing, sigma_mm: float = 1.0) -> np.
         return (derivative / np.float32(spacing_zyx[axis] * slope)) ** 2
 
     # scipy's filters release the GIL: the three axes run on the cores at once
-    with ThreadPoolExecutor(min(3, numba.config.NUMBA_NUM_THREADS)) as pool:
-        first, second, third = pool.map(squared_derivative, range(3))
+    first, second, third = concurrently([functools.partial(squared_derivative, axis) for axis in range(3)])
     return np.sqrt(first + second + third)
 
 

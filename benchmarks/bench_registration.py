@@ -96,7 +96,7 @@ Same kind of machine (AMD EPYC, Zen 3, 2 cores), its speed drifting by 10-15% wi
 code took 11.05, 11.78 and 10.50 s per registration in this session's three A/B runs). Nothing here changes
 a result: in every A/B all 40 cases gave bit-identical errors, so the accuracy above is session 18's.
 
-- **Independent searches run at once** on as many threads as numba has cores (`_concurrently`): each view's
+- **Independent searches run at once** on as many threads as numba has cores (`parallel.concurrently`): each view's
   geometry search, a body's searches by each similarity (8x: GC and GO; 2x, a small fragment: the two
   searches), the views' preparation, tissue casts and overlays. The compiled loops release the GIL, so one
   search's kernels fill the cores while another's CMA-ES update runs in Python. pycma seeded numpy's global
