@@ -86,8 +86,10 @@ lines), and where the CT looks like soft tissue inside the coarse bone. Each lab
 where it is a candidate; its known neighbours enter as boundary terms. Iterations stop when the flow
 residual stops falling; they run as compiled loops (numba) over label-nodes, edges and voxels, shared
 out among the cores. Each label then keeps the pieces connected to its seeds (an orphan joins the
-fragment it touches most, unless the midline prior bars that one there) and its enclosed cavities
-(marrow) are filled.
+fragment it touches most, unless the midline prior bars that one there). Last, after the reclaim
+(:func:`grow_rim`), each label takes the background it encloses within its slices in two of the three
+orientations (:func:`fill_cavities`): marrow as dark as soft tissue, also where it opens through a gap
+in the cortex, but not a channel such as the sacral canal.
 
 The result reports what the user should check (``info["warnings"]``): a label under ``SPECK_ML``, and a
 click whose own label holds less than half the labelled bone within 2 mm of it (:func:`overruled_clicks`):
@@ -131,6 +133,7 @@ log = logging.getLogger(__name__)
 SPECK_ML = 1.0  # a label smaller than this is reported: its seeds did not claim their fragment
 OVERRULED_RADIUS_MM = 2.0  # a click is reported when its label holds less than OVERRULED_SHARE ...
 OVERRULED_SHARE = 0.5      # ... of the labelled voxels this close to it (overruled_clicks)
+CAVITY_ORIENTATIONS = 2     # background a label encloses in this many of 3 slice orientations is its cavity
 
 METHODS = ("cmf", "region-grow")
 AIR_HU = -500.0
@@ -805,25 +808,58 @@ def _first_arrival(sources, free, steps):
     return owner.reshape(sources.shape), arrival.reshape(sources.shape)
 
 
-def fill_cavities(labels: np.ndarray, values, spacing=None, closing_mm: float = 0.0) -> np.ndarray:
-    """Fill the background cavities each label encloses (marrow darker than soft tissue), in place; with
-    ``closing_mm``, also the background pits and channels narrower than that (a morphological closing of
-    the label by a ball of that radius, taking background voxels only)."""
-    for label in values:
-        radius = [0, 0, 0] if not closing_mm else \
-            [max(1, int(round(closing_mm / h))) for h in np.asarray(spacing, float)[::-1]]
+def fill_cavities(labels: np.ndarray, values, spacing=None, closing_mm: float = 0.0,
+                  orientations: int = CAVITY_ORIENTATIONS) -> np.ndarray:
+    """Fill the background cavities each label encloses (marrow as dark as soft tissue), in place.
+
+    A background voxel is a cavity of a label if the label encloses it within its slice in at least
+    ``orientations`` of the three slice orientations (voxel axes) - see :func:`enclosed_in_slices`. With
+    ``closing_mm``, the label is first closed by a ball of that radius, so that pits and channels narrower
+    than that count as enclosed too (background voxels only are taken)."""
+    radius = [0, 0, 0] if not closing_mm else \
+        [max(1, int(round(closing_mm / h))) for h in np.asarray(spacing, float)[::-1]]
+    if closing_mm:
+        ball = np.ones([2 * r + 1 for r in radius], bool)
+        grid = np.indices(ball.shape) - np.array(radius)[:, None, None, None]
+        ball = np.sum((grid / np.maximum(np.array(radius), 1)[:, None, None, None]) ** 2, axis=0) <= 1.0
+
+    def cavity(label):  # reads only the label's own voxels, which no other label's fill changes
         box = bounding_box(labels == label, np.array(radius) + 1)
         if box is None:
-            continue
-        region = labels[box]
-        mask = region == label
+            return None, None
+        mask = labels[box] == label
         if closing_mm:
-            ball = np.ones([2 * r + 1 for r in radius], bool)
-            grid = np.indices(ball.shape) - np.array(radius)[:, None, None, None]
-            ball = np.sum((grid / np.maximum(np.array(radius), 1)[:, None, None, None]) ** 2, axis=0) <= 1.0
             mask = ndimage.binary_closing(mask, ball) | mask
-        region[_enclosed(mask) & (region == 0)] = label
+        return box, enclosed_in_slices(mask, orientations)
+
+    # the labels' cavities at once, then filled in the labels' order (a voxel two labels enclose: the first)
+    for label, (box, inside) in zip(values, concurrently([lambda label=label: cavity(label) for label in values])):
+        if box is not None:
+            region = labels[box]
+            region[inside & (region == 0)] = label
     return labels
+
+
+def enclosed_in_slices(mask: np.ndarray, orientations: int = CAVITY_ORIENTATIONS) -> np.ndarray:
+    """The voxels off a 3D ``mask`` that it encloses within their 2D slice (no in-plane face-connected path
+    off the mask reaches the slice's edge) in at least ``orientations`` (1-3) of the three orientations.
+
+    A cavity closed in 3D is enclosed in every slice through it (3 of 3). Marrow that opens to the outside
+    through a gap in the cortex is still enclosed in 2 or 3 orientations, except in line with the gap;
+    a channel (the sacral canal, a foramen) or a cup's hollow (the acetabulum's, cut by a tangent slice) is
+    enclosed only in the slices across it (1 of 3). Session 28: 2 of 3 took real CT 001's sacral marrow
+    (Dice 0.812 -> 0.916) and left the simulated cases as they were; 1 of 3 also fills acetabula."""
+    votes = np.zeros(mask.shape, np.uint8)
+    in_plane = np.zeros((3, 3, 3), bool)
+    in_plane[1, 1, :] = in_plane[1, :, 1] = True  # face neighbours within a slice of axis 0
+    for axis in range(3):
+        off = np.pad(~np.moveaxis(mask, axis, 0), ((0, 0), (1, 1), (1, 1)), constant_values=True)
+        pieces, count = ndimage.label(off, in_plane)
+        outside = np.zeros(count + 1, bool)
+        outside[pieces[:, 0, 0]] = True  # each slice's padded frame is one piece, joined to its edge
+        outside[0] = True  # the mask itself
+        votes += np.moveaxis(~outside[pieces[:, 1:-1, 1:-1]], 0, axis)
+    return votes >= orientations
 
 
 def _enclosed(mask: np.ndarray) -> np.ndarray:
@@ -873,7 +909,8 @@ class CMFParameters:
     cc: float = 0.3                    # augmented Lagrangian step (Yuan et al.)
     max_iterations: int = 300
     tolerance: float = 1e-4
-    fill_cavities: bool = True
+    fill_cavities: bool = True         # background a label encloses in >= cavity_orientations slice orientations
+    cavity_orientations: int = CAVITY_ORIENTATIONS  # ... of the three (enclosed_in_slices)
     closing_mm: float = 0.0            # ... and pits narrower than this (0: enclosed cavities only)
     adapt_intensity: bool = True       # re-estimate the trabecular HU around the seeds (adapt_to_seeds)
     intensity_model: str | None = None  # path of another bone_intensity_model.json
@@ -947,7 +984,7 @@ def seed_distances(ct: np.ndarray, spacing, seeds_kji: dict, probability: np.nda
                    valley_solid_mm: float = 0.0) -> np.ndarray:
     """Geodesic arrival times T_n (mm-equivalent) from each label's seeds, [label, z, y, x].
 
-    The front moves within the bone-like voxels (``probability`` >= 0.1, one-voxel holes closed) with
+    The front moves within the bone-like voxels (:func:`front_domain`, one-voxel holes closed) with
     local cost ``exp(|grad I_w| / s_w)``, ``I_w`` the CT clipped to [tissue mean, trabecular mean +
     ``distance_window_sd`` SD] HU of the intensity model: transitions between soft tissue and bone
     (gaps, fracture lines) and onto the dense ridge of a contact are dear, the cortex / trabecular
@@ -970,13 +1007,14 @@ def seed_distances(ct: np.ndarray, spacing, seeds_kji: dict, probability: np.nda
     valley = (cortical_mean + 2.0 * cortical_sd, valley_hu, valley_solid_mm) if valley_hu > 0 else None
     high = model.trabecular[1] + params.distance_window_sd * model.trabecular[2]
     starts = dict(seeds_kji)
+    bone_like = front_domain(probability, model)
     if release_mm is None:
         if any(np.any(ct[tuple(v.T)] > high) for v in seeds_kji.values()):
             high = model.trabecular[1]  # a seed on the dense ridge could not leave it: the plain window
     else:  # every click is a spot on the bone: its front starts from the bone under the window's top there
         for label, voxels in seeds_kji.items():
             ball = _ball_around(voxels, release_mm, spacing, ct.shape)
-            ball = ball[(ct[tuple(ball.T)] <= high) & (probability[tuple(ball.T)] >= 0.1)]
+            ball = ball[(ct[tuple(ball.T)] <= high) & bone_like[tuple(ball.T)]]
             starts[label] = np.unique(np.concatenate([voxels, ball]), axis=0)
     if fine is None:
         exponent = _cost_exponent(ct, spacing, low, high, params, valley)
@@ -989,12 +1027,22 @@ def seed_distances(ct: np.ndarray, spacing, seeds_kji: dict, probability: np.nda
             if valley is not None:
                 excess = _block_max(_valley_excess(fine_ct, fine_spacing, low, valley, params), factors)
                 exponent = np.minimum(exponent + excess, np.float32(params.max_edge))
-    domain = ndimage.binary_closing(probability >= 0.1, np.ones((3, 3, 3), bool), border_value=0)
-    domain |= probability >= 0.1
+    domain = ndimage.binary_closing(bone_like, np.ones((3, 3, 3), bool), border_value=0)
+    domain |= bone_like
     for voxels in seeds_kji.values():
         domain[tuple(voxels.T)] = True
     speed = np.where(domain, np.exp(-exponent), 0).astype(np.float32)
     return np.stack([geodesic_distance(speed, spacing, voxels, stop) for voxels in starts.values()])
+
+
+def front_domain(probability: np.ndarray, model: IntensityModel) -> np.ndarray:
+    """Where the geodesic fronts may move: P(bone) >= 0.1, and above what the model gives soft tissue one
+    SD above its mean. A wide trabecular component (adapted to fatty marrow around the clicks) lifts soft
+    tissue's P(bone) above 0.1: real CT 001's 0-100 HU have 0.175, and the sacrum's front ran through the
+    soft tissue into the right ilium, whose own front, from one click, arrived later (session 28)."""
+    _, mean, sd = model.soft_tissue
+    tissue = float(bone_probability(np.array([mean + sd], np.float32), model)[0])
+    return (probability >= 0.1) & (probability > tissue)
 
 
 def _cost_exponent(ct: np.ndarray, spacing, low: float, high: float, params: CMFParameters,
@@ -1342,8 +1390,6 @@ def cmf_solve(ct: np.ndarray, spacing, seeds_kji: dict, model: IntensityModel, p
     with timer.stage("labels"):
         result = values[fine]
         keep_seeded_components(result, seeds_kji, detached, barred)
-        if params.fill_cavities:
-            fill_cavities(result, seeds_kji, spacing, params.closing_mm)
     return result, info
 
 
@@ -1626,6 +1672,9 @@ def segment(ct: sitk.Image, seeds: dict, method: str = "cmf", **options) -> Segm
         if params.rim_mm:
             with timer.stage("rim"):
                 grow_rim(labels, bone_probability(crop, model) > 0.5, spacing, params.rim_mm)
+        if params.fill_cavities:  # last: the plates the reclaim gives back close some cavities' walls
+            with timer.stage("cavities"):
+                fill_cavities(labels, local, spacing, params.closing_mm, params.cavity_orientations)
     else:
         labels, info = region_grow_array(crop, spacing, local, model, params, timer)
     with timer.stage("output"):

@@ -1,6 +1,7 @@
 """Fragment segmentation: CMF and the region-grow baseline on a small synthetic fracture, bad input,
 the connected-to-seed rule, the intensity model, the file interface, and one real fracture CT."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -741,3 +742,58 @@ def test_gradient_magnitude_is_a_ramps_slope_in_hu_per_mm_on_an_anisotropic_grid
     ramp = (3.0 * x - 4.0 * y + 12.0 * z).astype(np.float32)  # HU, slope 13 HU/mm
     inner = seg.gradient_magnitude(ramp, spacing, sigma_mm=1.0)[8:-8, 8:-8, 8:-8]
     assert np.allclose(inner, 13.0, rtol=1e-4)
+
+
+def test_enclosed_in_slices_takes_marrow_behind_a_gap_but_not_a_channel():
+    shell = np.zeros((20, 20, 20), bool)
+    shell[2:18, 2:18, 2:18] = True
+    shell[4:16, 4:16, 4:16] = False        # a 12^3 cavity inside a cortex 2 voxels thick
+    assert np.array_equal(seg.enclosed_in_slices(shell), ~shell & ndimage.binary_fill_holes(shell))
+    shell[9:11, 9:11, 16:18] = False       # a 2 x 2 gap in one wall opens it: no longer a hole in 3D
+    assert not (ndimage.binary_fill_holes(shell) & ~shell).any()
+    taken = seg.enclosed_in_slices(shell)
+    in_line = np.zeros_like(shell)
+    in_line[9:11, 9:11, 4:16] = True       # the column of marrow that sees out through the gap
+    cavity = np.zeros_like(shell)
+    cavity[4:16, 4:16, 4:16] = True
+    assert np.array_equal(taken, cavity & ~in_line)
+
+    tube = np.zeros((20, 20, 40), bool)    # a channel (the sacral canal): enclosed only across its axis
+    tube[5:15, 5:15] = True
+    tube[8:12, 8:12] = False
+    assert not seg.enclosed_in_slices(tube).any()
+    assert seg.enclosed_in_slices(tube, orientations=1).sum() == 4 * 4 * 40
+
+
+def test_fill_cavities_gives_each_label_its_own_cavity_and_leaves_other_labels():
+    labels = np.zeros((20, 20, 40), np.uint8)
+    labels[2:18, 2:18, 2:18] = 11
+    labels[4:16, 4:16, 4:16] = 0
+    labels[9:11, 9:11, 16:18] = 0           # the gap
+    labels[2:18, 2:18, 22:38] = 12
+    labels[4:16, 4:16, 24:36] = 0
+    labels[6:8, 6:8, 26:28] = 11            # a speck of another label inside 12's cavity stays as it is
+    filled = seg.fill_cavities(labels.copy(), [11, 12])
+    assert np.count_nonzero((filled == 11) & (labels == 0)) == 12 ** 3 - 2 * 2 * 12
+    assert np.count_nonzero((filled == 12) & (labels == 0)) == 12 ** 3 - 2 * 2 * 2
+    assert np.array_equal(filled[labels != 0], labels[labels != 0])
+
+
+def test_fronts_stay_out_of_soft_tissue_when_a_wide_trabecular_model_calls_it_bone_like():
+    # real CT 001's clicks in fatty marrow widened the trabecular component to 264 +- 142 HU: soft tissue
+    # then had P(bone) = 0.175, and the sacrum's front ran through it into the ilium (session 28)
+    default = seg.load_intensity_model()
+    (w_trabecular, _, _), cortical = default.bone
+    fatty = dataclasses.replace(default, bone=((w_trabecular, 264.0, 142.0), cortical))
+    tissue_hu = default.soft_tissue[1]
+    assert seg.bone_probability(np.array([tissue_hu], np.float32), fatty)[0] > 0.1
+    ct = np.full((12, 12, 40), tissue_hu, np.float32)
+    ct[2:10, 2:10, 2:15] = 400.0           # the seeded bone
+    ct[2:10, 2:10, 25:38] = 400.0          # another bone, 10 mm of soft tissue away
+    seeds = {1: np.array([[6, 6, 8]])}
+    for model in (default, fatty):
+        probability = seg.data_probability(ct, model, seg.CMFParameters())
+        arrival = seg.seed_distances(ct, (1.0, 1.0, 1.0), seeds, probability, model, seg.CMFParameters())[0]
+        assert np.isfinite(arrival[6, 6, 2:15]).all()
+        assert not np.isfinite(arrival[:, :, 16:24]).any()   # no front through the soft tissue
+        assert not np.isfinite(arrival[6, 6, 25:38]).any()

@@ -50,6 +50,53 @@ REAL_CT_DIR = REPO.parent / "shared" / "data" / "pelvic-fracture-ct"
 
 # Hand-written notes of past runs, newest first; the report carries them below its table.
 NOTES = """
+## 2026-12-21, session 28: the real CTs' goal met - fronts kept out of soft tissue, marrow behind a cortical gap filled
+
+Real CTs, Dice per fragment: mean 0.940 -> 0.974, min 0.812 -> 0.955 (goal >= 0.93). The 30 simulated
+cases are unchanged (mean Dice 0.9690, mean Hausdorff 4.655 mm, per fragment the same to 0.5 mm).
+
+**Diagnosis 1 (real 001: 23.0 k voxels of the right innominate labelled sacrum, 21 at 0.915).** The
+sacrum's clicks lie in fatty marrow (one at -107 HU), so `adapt_to_seeds` widened the trabecular component
+to 264 +- 142 HU, and P(bone) of all soft tissue (0-100 HU) rose to 0.175, above the geodesic's domain
+threshold of 0.1. Every front then ran through the soft tissue: the sacrum's arrived at the right
+ilium's medial rim from outside (T 170-560 at the entry points) before the ilium's own front from its
+single click (T 610-2000), the competition gave the rim to the sacrum, and the regulariser bridged the
+3-5 mm joint space between them. **Change:** the fronts move where P(bone) >= 0.1 and above what the model
+gives soft tissue one SD above its mean (`front_domain`). On the 30 simulated cases that value is
+0.003-0.051 (< 0.1), so their domain and labels are the same; real 001's swap is gone (21: 0.915 ->
+0.982, Hausdorff 23.9 -> 0.9 mm) and its case takes 35.5 s instead of 73 s (the fronts no longer fill the
+tissue).
+
+**Diagnosis 2 (real 001's sacrum, 0.812: 73.7 k voxels of fatty marrow, median 50 HU, left to
+background).** The marrow pockets of the sacral alae are walled by cortex in most slices but open through
+gaps, so no 3D hole fill took them. An axial slice-wise fill took them (sacrum 0.895, 11 0.977) but also
+the hollows that tangent slices cut from a cup or a channel: on the simulated cases 1-7 slices thick, in
+the acetabulum, Dice -0.001 to -0.003 per fragment. **Change:** a label takes the background it encloses
+within its slices in two of the three orientations (`enclosed_in_slices`, `cavity_orientations` 2),
+after the reclaim (the plates it gives back close some walls; before it, the rule took nothing on real
+001). A cavity closed in 3D is enclosed in all three; marrow behind a gap in two or three, except in line
+with the gap; a channel (the sacral canal) or a cup's hollow in one. On saved labels (real 001, 002 and
+the first 7 simulated cases):
+
+| voxels taken where the label encloses them in | real 001 (1, 11, 12, 21) | real 002's sacrum | simulated |
+|---|---|---|---|
+| 3D (before) | 0.812, 0.923, 0.971, 0.915 | 0.935 | |
+| >= 1 of 3 orientations | 0.912, 0.976, 0.972, 0.949 | 0.948 | Dice -0.003 to +0.001 per fragment, Hausdorff up to +5.3 mm (case_006's 11; acetabula) |
+| >= 2 of 3 (adopted) | 0.916, 0.978, 0.971, 0.952 | 0.974 | Hausdorff unchanged, Dice +0.0002 / +0.0001 on two fragments |
+| 3 of 3 | 0.871, 0.978, 0.971, 0.951 | 0.963 | unchanged |
+
+With both changes, this run: real 001 0.955, 0.979, 0.975, 0.982 (Hausdorff 4.3, 0.9, 0.9, 0.9 mm);
+real 002 0.974, 0.975, 0.970, 0.980, 0.979. Tried first and not adopted: the template's sacrum (the
+shipped adaptive template, fitted by `fit_to_labels`) as a shape prior for the marrow. Fitted to the
+truth itself it reaches Dice 0.777 with it (the atlas is one subject's pelvis deformed), and the union of
+the segmentation with its interior 0.871 at best.
+
+**Time.** The cavity stage takes 0.92 s per case (the old 3D fill ~0.3 s); computing the labels'
+enclosures on threads (`concurrently`, then filled in the labels' order, the same labels) takes it to
+about 0.5 s. This run's 23.0 s per case (33.3 CPU) ran on a machine 1.25x slower than usual (three 3000
+x 3000 matrix products 7.65 s, against 6.1): its max-flow stages took 17% longer than session 26's, with
+the same labels.
+
 ## 2026-12-21, session 27: a click another label overruled is reported; two levers measured, not adopted
 
 **Where the large swaps within one bone come from (case_026's 11 at 21.0 mm, 12 at 14.8; case_014's 22
