@@ -52,7 +52,7 @@ REAL_CT_DIR = REPO.parent / "shared" / "data" / "pelvic-fracture-ct"
 NOTES = """
 ## 2026-12-21, session 28: the real CTs' goal met - fronts kept out of soft tissue, marrow behind a cortical gap filled
 
-Real CTs, Dice per fragment: mean 0.940 -> 0.974, min 0.812 -> 0.955 (goal >= 0.93). The 30 simulated
+Real CTs, Dice per fragment, on the bench's click draw: mean 0.940 -> 0.974, min 0.812 -> 0.955 (goal >= 0.93; other draws below). The 30 simulated
 cases are unchanged (mean Dice 0.9690, mean Hausdorff 4.655 mm, per fragment the same to 0.5 mm).
 
 **Diagnosis 1 (real 001: 23.0 k voxels of the right innominate labelled sacrum, 21 at 0.915).** The
@@ -90,6 +90,24 @@ real 002 0.974, 0.975, 0.970, 0.980, 0.979. Tried first and not adopted: the tem
 shipped adaptive template, fitted by `fit_to_labels`) as a shape prior for the marrow. Fitted to the
 truth itself it reaches Dice 0.777 with it (the atlas is one subject's pelvis deformed), and the union of
 the segmentation with its interior 0.871 at best.
+
+**Other click draws (the same protocol, other generator seeds for the clicks and the soft tissue).** The goal
+holds on the bench's draw, not on every draw. Measured with this code (not with the code before it):
+
+| draw | real 001 (1, 11, 12, 21) | real 002 (1, 11, 12, 13, 21) |
+|---|---|---|
+| 4 (the bench's) | 0.955, 0.979, 0.975, 0.982 | 0.974, 0.975, 0.970, 0.980, 0.979 |
+| 5 | **0.723**, 0.979, 0.964, 0.912 | 0.972, 0.969, **0.916**, 0.980, 0.979 |
+| 6 | **0.768**, 0.979, 0.976, 0.971 | 0.973, 0.975, 0.970, 0.980, 0.979 |
+| 7 | 0.959, 0.980, 0.978, 0.982 | 0.963, 0.975, 0.970, 0.980, 0.972 |
+
+In draw 5 the right innominate's one click lies in fatty marrow (57 HU), which the new domain leaves out,
+so its front cannot leave the click and the sacrum takes 53 k voxels of it. Tried and reverted: letting the
+fronts also into tissue-like voxels that denser voxels enclose in 2 of 3 slice orientations. It mended
+draw 6 (001's sacrum 0.768 -> 0.954) and helped draw 5 (0.723 -> 0.815), but it broke draw 7 of real 002
+(sacrum 0.61, 21 0.355), because the pelvic ring and the joint spaces enclose soft tissue between two bones
+too. A click in fatty marrow needs its own rule, for example a release into the marrow around the click
+only.
 
 **Time.** The cavity stage takes 0.92 s per case (the old 3D fill ~0.3 s); computing the labels'
 enclosures on threads (`concurrently`, then filled in the labels' order, the same labels) takes it to
