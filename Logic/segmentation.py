@@ -984,7 +984,8 @@ def seed_distances(ct: np.ndarray, spacing, seeds_kji: dict, probability: np.nda
                    valley_solid_mm: float = 0.0) -> np.ndarray:
     """Geodesic arrival times T_n (mm-equivalent) from each label's seeds, [label, z, y, x].
 
-    The front moves within the bone-like voxels (:func:`front_domain`, one-voxel holes closed) with
+    The front moves within the bone-like voxels (:func:`front_domain`; one-voxel holes closed where the
+    CT is brighter than soft tissue's mean + 1 SD, so that no closing bridges a joint space) with
     local cost ``exp(|grad I_w| / s_w)``, ``I_w`` the CT clipped to [tissue mean, trabecular mean +
     ``distance_window_sd`` SD] HU of the intensity model: transitions between soft tissue and bone
     (gaps, fracture lines) and onto the dense ridge of a contact are dear, the cortex / trabecular
@@ -1027,7 +1028,10 @@ def seed_distances(ct: np.ndarray, spacing, seeds_kji: dict, probability: np.nda
             if valley is not None:
                 excess = _block_max(_valley_excess(fine_ct, fine_spacing, low, valley, params), factors)
                 exponent = np.minimum(exponent + excess, np.float32(params.max_edge))
+    # one-voxel holes closed, but never across soft tissue: the closing bridged real CT 001's sacroiliac
+    # joint space (1-2 coarse voxels between fatty bone), and the sacrum's front took the ilium (session 29)
     domain = ndimage.binary_closing(bone_like, np.ones((3, 3, 3), bool), border_value=0)
+    domain &= ct > low + model.soft_tissue[2]
     domain |= bone_like
     for voxels in seeds_kji.values():
         domain[tuple(voxels.T)] = True

@@ -797,3 +797,22 @@ def test_fronts_stay_out_of_soft_tissue_when_a_wide_trabecular_model_calls_it_bo
         assert np.isfinite(arrival[6, 6, 2:15]).all()
         assert not np.isfinite(arrival[:, :, 16:24]).any()   # no front through the soft tissue
         assert not np.isfinite(arrival[6, 6, 25:38]).any()
+
+
+def test_fronts_do_not_bridge_a_joint_space_two_voxels_wide():
+    # real CT 001 under other clicks: a closing of the fronts' domain filled its right sacroiliac joint
+    # space (1-2 coarse voxels of tissue between fatty bone), and the sacrum's front crossed into the
+    # ilium, whose one click lay 50 mm away (session 29)
+    default = seg.load_intensity_model()
+    (w_trabecular, _, _), cortical = default.bone
+    fatty = dataclasses.replace(default, bone=((w_trabecular, 264.0, 142.0), cortical))
+    ct = np.full((12, 12, 40), default.soft_tissue[1], np.float32)
+    ct[2:10, 2:10, 2:15] = 250.0           # the seeded bone
+    ct[2:10, 2:10, 17:38] = 250.0          # another bone across a joint space of two voxels
+    seeds = {1: np.array([[6, 6, 8]])}
+    for model in (default, fatty):
+        probability = seg.data_probability(ct, model, seg.CMFParameters())
+        arrival = seg.seed_distances(ct, (1.0, 1.0, 1.0), seeds, probability, model, seg.CMFParameters())[0]
+        assert np.isfinite(arrival[6, 6, 2:15]).all()
+        assert not np.isfinite(arrival[:, :, 15:17]).any()   # the joint space
+        assert not np.isfinite(arrival[6, 6, 17:38]).any()

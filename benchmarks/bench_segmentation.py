@@ -50,6 +50,48 @@ REAL_CT_DIR = REPO.parent / "shared" / "data" / "pelvic-fracture-ct"
 
 # Hand-written notes of past runs, newest first; the report carries them below its table.
 NOTES = """
+## 2026-12-21, session 29: no closing of the fronts' domain across soft tissue; the real CTs under four click draws
+
+**Diagnosis (real 001 under click draw 5: the sacrum took 53 k voxels of the right innominate, 21 at
+0.912; session 28 took the cause to be a front stuck in fatty marrow, which it was not).** The right
+innominate's one click (57 HU) lies 1.0 mm from the fronts' domain, and the 3 mm release starts its front
+from the bone around it. The sacrum's front instead crossed the right sacroiliac joint: the coarse
+geodesic's domain was closed by a 3 x 3 x 3 box, which fills gaps of up to two coarse voxels (4 mm), and
+so the joint space (two coarse voxels of 12-21 HU between fatty bone of 110-190 HU, whose gradient is a
+weak barrier). The front crossed at T 512-654 and reached the ilium's posterior part (7.0 k coarse voxels,
+18 mm from the sacrum) at T 1048, before the ilium's own front from its click at the pubis, 50 mm and
+more away (T 1123). Draw 4's click lies near the joint, which is why the bench's draw did not show it.
+
+**Change.** The closing fills only voxels brighter than soft tissue's mean + 1 SD (the level that
+`front_domain` already keeps out): the partial-volume voxels of thin bone, never a joint space of tissue.
+Test: fronts do not cross a joint space two voxels wide between two bones, with the atlas model or the
+fatty one.
+
+| fronts' domain | real 001's sacrum, draws 4 / 5 / 6 | real 002's min, draws 5 / 7 | simulated: Dice; Hausdorff mean (median), mm |
+|---|---|---|---|
+| closed by a 3 x 3 x 3 box (session 28) | 0.955 / 0.723 / 0.768 | 0.916 / 0.963 | 0.9690; 4.655 (3.00) |
+| not closed | 0.956 / 0.954 / 0.954 | 0.970 / 0.970 | 0.9693; 4.889 (3.00) |
+| **closed where the CT > tissue mean + 1 SD (now the default)** | **0.956 / 0.954 / 0.954** | **0.970 / 0.970** | **0.9692; 4.903 (3.08)** |
+
+- Not closing at all lost case_015's 12 (3.2 -> 6.8 mm) and case_023's 22 (4.1 -> 10.7), which the
+  partial-volume closing keeps.
+- **Gains on the simulated cases** (the adopted rule, Hausdorff): case_017's 21 and 22 26.0 / 11.5 -> 5.4 /
+  7.1 mm (Dice 0.960 / 0.923 -> 0.967 / 0.947), case_005's 21 and 22 9.1 / 6.4 -> 7.7 / 5.1, case_016's 21
+  7.0 -> 6.5.
+- **Losses:** case_001's 11 and 21 2.0 / 9.1 -> 15.8 / 47.7 mm (Dice 0.980 / 0.967 -> 0.976 / 0.961): the
+  right pubic body (3.9 k voxels) goes 1.5 k to the left innominate and 2.3 k to background, session 26's
+  case again. Its path from the right innominate's seeds along the thin inferior ramus crosses coarse voxels
+  of 19-50 HU, a break in the simulated CT's ramus that only the old closing bridged: T_21 at the pubic
+  body 19.3 k with it, 32.8 k now, against the left innominate's 31.1 k across the symphysis. case_022's 21
+  2.2 -> 10.4 (a 47-voxel island of thin bone left to background), its 1 3.5 -> 5.4; case_016's 22 6.1 ->
+  6.8; case_021's 22 4.2 -> 5.0.
+- The real CTs under the bench's draw are unchanged to 0.001; the other draws are now a bench option
+  (`--real-draws 5,6,7`) with a row of their own in the table.
+- **Time:** 13.9 s wall per simulated case (20.0 s CPU; median 13.1, the first case 28.5 s as numba
+  recompiled the changed module). This machine is another 2-core AMD EPYC, compiling for znver3 and about
+  twice as fast as sessions 20-28's (three 3000 x 3000 matrix products 2.9 s against 6.1), so the figure is
+  not comparable with their 20-23 s.
+
 ## 2026-12-21, session 28: the real CTs' goal met - fronts kept out of soft tissue, marrow behind a cortical gap filled
 
 Real CTs, Dice per fragment, on the bench's click draw: mean 0.940 -> 0.974, min 0.812 -> 0.955 (goal >= 0.93; other draws below). The 30 simulated
@@ -1068,8 +1110,9 @@ def simulated_cases(count: int, workers: int = 1) -> list[Path]:
     return [Path(_make_case(k)) for k in range(count)]
 
 
-def real_cases() -> list[dict]:
-    """The real fracture CTs as composed volumes: ``{"name", "ct", "labels", "seeds", "fractured"}``."""
+def real_cases(draw: int = BENCH_SEED) -> list[dict]:
+    """The real fracture CTs as composed volumes: ``{"name", "ct", "labels", "seeds", "fractured"}``; ``draw``
+    seeds the soft tissue and the clicks."""
     from scipy import ndimage
     cases = []
     folders = sorted(p for p in REAL_CT_DIR.iterdir() if p.is_dir()) if REAL_CT_DIR.exists() else []
@@ -1098,7 +1141,7 @@ def real_cases() -> list[dict]:
                     fractured.add(base + rank)
             ct = np.where(mask > 0, values.astype(np.float32), ct)
         # soft tissue: a smooth field within 0-60 HU (drawn on a 4x coarser grid) plus noise of SD 10 HU
-        rng = np.random.default_rng([BENCH_SEED, int(name)])
+        rng = np.random.default_rng([draw, int(name)])
         coarse = ndimage.gaussian_filter(rng.standard_normal([n // 4 + 2 for n in ct.shape]), 10.0 / 4 / spacing.mean())
         field = ndimage.zoom(coarse / coarse.std(), 4, order=1)[:ct.shape[0], :ct.shape[1], :ct.shape[2]]
         tissue = 30.0 + 30.0 * np.tanh(field)
@@ -1208,6 +1251,14 @@ def table(records: list[dict], methods: list[str]) -> str:
     if rim:
         rows.append(f"| ... real CTs, CMF with {ANNOTATION_OPTIONS} (the annotators' convention) | | | >= 0.93 | "
                     f"{np.mean(rim):.3f}; {np.min(rim):.3f} |" + " |" * (len(methods) - 1))
+    other_draws = sorted({r["draw"] for r in records if r["method"].startswith("cmf, click draw")})
+    if other_draws:
+        cells = []
+        for draw in other_draws:
+            dices = [f["dice"] for r in records if r["method"] == f"cmf, click draw {draw}" for f in r["fragments"].values()]
+            cells.append(f"draw {draw}: {np.mean(dices):.3f}, min {np.min(dices):.3f}")
+        rows.append(f"| ... real CTs, CMF, other draws of the clicks and soft tissue | | | >= 0.93 | "
+                    f"{'; '.join(cells)} |" + " |" * (len(methods) - 1))
     corrected = [r for r in records if r["method"] == "cmf, corrected"]
     if corrected:
         dices = [f["dice"] for r in corrected for f in r["fragments"].values()]
@@ -1243,6 +1294,9 @@ def main(argv=None) -> int:
     parser.add_argument("--no-real", action="store_true", help="skip the real fracture CTs")
     parser.add_argument("--only", default="", help="comma-separated simulated case numbers (of the first --cases)")
     parser.add_argument("--real-only", action="store_true", help="skip the simulated cases")
+    parser.add_argument("--real-draws", default=str(BENCH_SEED),
+                        help=f"comma-separated draws of the real CTs' clicks and soft tissue; the table's real-CT row "
+                             f"is draw {BENCH_SEED}'s, the others get a row of their own")
     parser.add_argument("--option", action="append", default=[], metavar="NAME=VALUE",
                         help="a CMF option (Python literal), for experiments; repeatable")
     parser.add_argument("--save", default="", help="folder to write each label map into (diagnosis)")
@@ -1286,18 +1340,22 @@ def main(argv=None) -> int:
             for r in case_records:
                 print(f"{folder.name} {r['method']}: wall {r['wall_s']:.1f} s cpu {r['cpu_s']:.1f} s, Dice " +
                       ", ".join(f"{k} {f['dice']:.3f}" for k, f in r["fragments"].items()), flush=True)
-    if not args.no_real:
-        for case in real_cases():
-            variants = [(m, m, cmf_options if m == "cmf" else {}) for m in methods]
-            if "cmf" in methods:
-                variants.append(("cmf, annotators' rim", "cmf", dict(cmf_options, **ANNOTATION_OPTIONS)))
+    draws = [] if args.no_real else [int(d) for d in args.real_draws.split(",")]
+    for draw in draws:
+        for case in real_cases(draw):
+            if draw == BENCH_SEED:
+                variants = [(m, m, cmf_options if m == "cmf" else {}) for m in methods]
+                if "cmf" in methods:
+                    variants.append(("cmf, annotators' rim", "cmf", dict(cmf_options, **ANNOTATION_OPTIONS)))
+            else:  # the robustness to where the user clicks: CMF only
+                variants = [(f"cmf, click draw {draw}", "cmf", cmf_options)] if "cmf" in methods else []
             for name, method, options in variants:
-                save = (Path(args.save) / f"{case['name'].replace(' ', '_')}_{name.split(',')[0]}"
-                        f"{'_rim' if ',' in name else ''}.nii.gz") if args.save else None
+                suffix = {"cmf, annotators' rim": "cmf_rim"}.get(name, name.replace(", click draw ", "_draw"))
+                save = Path(args.save) / f"{case['name'].replace(' ', '_')}_{suffix}.nii.gz" if args.save else None
                 record, _ = run_case(case["ct"], case["labels"], case["seeds"], method, save, **options)
-                record.update(name=case["name"], real=True, fractured=case["fractured"], method=name)
+                record.update(name=case["name"], real=True, fractured=case["fractured"], method=name, draw=draw)
                 records.append(record)
-                print(f"{case['name']} {method}: wall {record['wall_s']:.1f} s, Dice " +
+                print(f"{case['name']} {name}: wall {record['wall_s']:.1f} s, Dice " +
                       ", ".join(f"{k} {f['dice']:.3f}" for k, f in record["fragments"].items()), flush=True)
     load_after = os.getloadavg()
     lines = ["# Fragment segmentation benchmark (issue 4)", "",
