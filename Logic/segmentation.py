@@ -1031,7 +1031,7 @@ def seed_distances(ct: np.ndarray, spacing, seeds_kji: dict, probability: np.nda
     # one-voxel holes closed, but never across soft tissue: the closing bridged real CT 001's sacroiliac
     # joint space (1-2 coarse voxels between fatty bone), and the sacrum's front took the ilium (session 29)
     domain = ndimage.binary_closing(bone_like, np.ones((3, 3, 3), bool), border_value=0)
-    domain &= ct > low + model.soft_tissue[2]
+    domain &= ct > tissue_top_hu(model)
     domain |= bone_like
     for voxels in seeds_kji.values():
         domain[tuple(voxels.T)] = True
@@ -1039,13 +1039,19 @@ def seed_distances(ct: np.ndarray, spacing, seeds_kji: dict, probability: np.nda
     return np.stack([geodesic_distance(speed, spacing, voxels, stop) for voxels in starts.values()])
 
 
+def tissue_top_hu(model: IntensityModel) -> float:
+    """Soft tissue's mean + 1 SD (HU): the fronts' domain stays above it (:func:`front_domain`, and the
+    closing of :func:`seed_distances`)."""
+    _, mean, sd = model.soft_tissue
+    return mean + sd
+
+
 def front_domain(probability: np.ndarray, model: IntensityModel) -> np.ndarray:
     """Where the geodesic fronts may move: P(bone) >= 0.1, and above what the model gives soft tissue one
-    SD above its mean. A wide trabecular component (adapted to fatty marrow around the clicks) lifts soft
+    SD above its mean (:func:`tissue_top_hu`). A wide trabecular component (adapted to fatty marrow around the clicks) lifts soft
     tissue's P(bone) above 0.1: real CT 001's 0-100 HU have 0.175, and the sacrum's front ran through the
     soft tissue into the right ilium, whose own front, from one click, arrived later (session 28)."""
-    _, mean, sd = model.soft_tissue
-    tissue = float(bone_probability(np.array([mean + sd], np.float32), model)[0])
+    tissue = float(bone_probability(np.array([tissue_top_hu(model)], np.float32), model)[0])
     return (probability >= 0.1) & (probability > tissue)
 
 

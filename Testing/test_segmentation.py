@@ -779,22 +779,29 @@ def test_fill_cavities_gives_each_label_its_own_cavity_and_leaves_other_labels()
     assert np.array_equal(filled[labels != 0], labels[labels != 0])
 
 
-def test_fronts_stay_out_of_soft_tissue_when_a_wide_trabecular_model_calls_it_bone_like():
-    # real CT 001's clicks in fatty marrow widened the trabecular component to 264 +- 142 HU: soft tissue
-    # then had P(bone) = 0.175, and the sacrum's front ran through it into the ilium (session 28)
+def _fronts_over_two_bones(bone_hu: float, second: slice):
+    """The first front's arrival (seeded at x = 8 in the bone at x 2-14, another bone at ``second``; 1 mm
+    voxels, the rest soft tissue at its mean) under the atlas model and under a fatty one: real CT 001's
+    clicks in fatty marrow widened the trabecular component to 264 +- 142 HU (session 28)."""
     default = seg.load_intensity_model()
     (w_trabecular, _, _), cortical = default.bone
     fatty = dataclasses.replace(default, bone=((w_trabecular, 264.0, 142.0), cortical))
-    tissue_hu = default.soft_tissue[1]
-    assert seg.bone_probability(np.array([tissue_hu], np.float32), fatty)[0] > 0.1
-    ct = np.full((12, 12, 40), tissue_hu, np.float32)
-    ct[2:10, 2:10, 2:15] = 400.0           # the seeded bone
-    ct[2:10, 2:10, 25:38] = 400.0          # another bone, 10 mm of soft tissue away
-    seeds = {1: np.array([[6, 6, 8]])}
+    assert seg.bone_probability(np.array([default.soft_tissue[1]], np.float32), fatty)[0] > 0.1
+    ct = np.full((12, 12, 40), default.soft_tissue[1], np.float32)
+    ct[2:10, 2:10, 2:15] = bone_hu
+    ct[2:10, 2:10, second] = bone_hu
     for model in (default, fatty):
         probability = seg.data_probability(ct, model, seg.CMFParameters())
-        arrival = seg.seed_distances(ct, (1.0, 1.0, 1.0), seeds, probability, model, seg.CMFParameters())[0]
+        arrival = seg.seed_distances(ct, (1.0, 1.0, 1.0), {1: np.array([[6, 6, 8]])}, probability, model,
+                                     seg.CMFParameters())[0]
         assert np.isfinite(arrival[6, 6, 2:15]).all()
+        yield arrival
+
+
+def test_fronts_stay_out_of_soft_tissue_when_a_wide_trabecular_model_calls_it_bone_like():
+    # with the fatty model soft tissue has P(bone) = 0.175, and the sacrum's front ran through it into the
+    # ilium (session 28)
+    for arrival in _fronts_over_two_bones(400.0, slice(25, 38)):  # another bone 10 mm of soft tissue away
         assert not np.isfinite(arrival[:, :, 16:24]).any()   # no front through the soft tissue
         assert not np.isfinite(arrival[6, 6, 25:38]).any()
 
@@ -803,16 +810,6 @@ def test_fronts_do_not_bridge_a_joint_space_two_voxels_wide():
     # real CT 001 under other clicks: a closing of the fronts' domain filled its right sacroiliac joint
     # space (1-2 coarse voxels of tissue between fatty bone), and the sacrum's front crossed into the
     # ilium, whose one click lay 50 mm away (session 29)
-    default = seg.load_intensity_model()
-    (w_trabecular, _, _), cortical = default.bone
-    fatty = dataclasses.replace(default, bone=((w_trabecular, 264.0, 142.0), cortical))
-    ct = np.full((12, 12, 40), default.soft_tissue[1], np.float32)
-    ct[2:10, 2:10, 2:15] = 250.0           # the seeded bone
-    ct[2:10, 2:10, 17:38] = 250.0          # another bone across a joint space of two voxels
-    seeds = {1: np.array([[6, 6, 8]])}
-    for model in (default, fatty):
-        probability = seg.data_probability(ct, model, seg.CMFParameters())
-        arrival = seg.seed_distances(ct, (1.0, 1.0, 1.0), seeds, probability, model, seg.CMFParameters())[0]
-        assert np.isfinite(arrival[6, 6, 2:15]).all()
+    for arrival in _fronts_over_two_bones(250.0, slice(17, 38)):  # across a joint space of two voxels
         assert not np.isfinite(arrival[:, :, 15:17]).any()   # the joint space
         assert not np.isfinite(arrival[6, 6, 17:38]).any()
