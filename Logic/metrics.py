@@ -117,6 +117,31 @@ def evaluate(reference, test, spacing=None, labels=None) -> dict:
             "success": success(dices)}
 
 
+def with_reference_labels(reference, test, spacing=None):
+    """``test``'s foreground (label > 0) carrying ``reference``'s labels: where ``reference`` has a
+    fragment its label, elsewhere the label of the nearest reference fragment voxel (in mm). An image
+    if both are images, else an array ([z, y, x], ``spacing`` (x, y, z) mm).
+
+    This is ``test`` with every fragment separated perfectly and only its bone / background boundary
+    its own: scored with :func:`evaluate`, it splits a segmentation's error into its boundary's and,
+    what the boundary does not explain, its separation's."""
+    images = isinstance(reference, sitk.Image)
+    reference_array, test_array, spacing = _arrays(reference, test, spacing)
+    relabelled = np.zeros(test_array.shape, reference_array.dtype)
+    kji = np.argwhere((reference_array > 0) | (test_array > 0))
+    if len(kji) and np.any(reference_array):
+        box = tuple(slice(lo, hi + 1) for lo, hi in zip(kji.min(0), kji.max(0)))
+        ref = reference_array[box]
+        _, nearest = ndimage.distance_transform_edt(ref == 0, sampling=np.asarray(spacing, float)[::-1],
+                                                    return_indices=True)
+        relabelled[box] = np.where(test_array[box] > 0, ref[tuple(nearest)], 0)
+    if not images:
+        return relabelled
+    image = sitk.GetImageFromArray(relabelled)
+    image.CopyInformation(test)
+    return image
+
+
 def success(dices, threshold: float = SUCCESS_DICE) -> bool:
     """The study's success criterion: every fragment's Dice exceeds ``threshold`` (0.70)."""
     dices = list(dices.values()) if isinstance(dices, dict) else list(dices)

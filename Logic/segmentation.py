@@ -73,7 +73,11 @@ plate 64 mm across; 60 until session 24 stopped short of a piece that the bones 
 12 mm from its bone). Bone that fragments of one bone both reach goes to the first to arrive (session
 23; it stayed background before); bone that two bones reach stays background, unless the max-flow gave
 it to one of them and only the connectivity rule took it away (a piece cut loose from its seeds,
-``reclaim_detached``; session 24): that bone takes it. Option ``rim_mm`` then
+``reclaim_detached``; session 24): that bone takes it. Nor does an innominate contest bone past the
+midline prior's ramp (``bone_midline_mm`` + ``midline_ramp_mm``) on the other's side: there the other
+takes it (session 30: case_001's right pubic body, 10-56 mm right of the plane, stayed background
+because the left innominate reached it across the symphysis too; a bar from 5 mm on took a fragment
+pushed inwards from its own bone). Option ``rim_mm`` then
 lets each label take the bone-like partial-volume rim it reaches, the convention of clinical
 annotations; off, as the simulator's labels hold the voxels at least half bone.
 
@@ -734,7 +738,7 @@ def overruled_clicks(labels: np.ndarray, seeds_kji: dict, spacing, radius_mm: fl
 
 
 def grow_rim(labels: np.ndarray, bone_like: np.ndarray, spacing, reach_mm: float,
-             prefer: np.ndarray | None = None) -> np.ndarray:
+             prefer: np.ndarray | None = None, barred: dict | None = None) -> np.ndarray:
     """Each label takes the background voxels that are ``bone_like`` and reachable from it through such
     voxels in face steps within ``reach_mm`` (steps of the finest spacing), in place, returned.
 
@@ -743,13 +747,17 @@ def grow_rim(labels: np.ndarray, bone_like: np.ndarray, spacing, reach_mm: float
     bones stays open, unless ``prefer`` (a decade per voxel, 0 for none) names one of them: that bone
     then takes it. With D1's bone (``reclaim_mm``): the thin plates and tips the regulariser shaved off;
     with the intensity model's bone before the partial-volume rule (``rim_mm``): the rim annotators count
-    as bone."""
+    as bone. ``barred``: {label: bool array of labels' shape} where that label's bone contests nothing
+    (far on the other innominate's side of the midline prior's plane): it takes a voxel there only if
+    no other bone reaches it."""
     steps = max(1, int(round(reach_mm / min(spacing))))
     free = bone_like & (labels == 0)
+    barred = barred or {}
     bones = _labels_by_decade(int(v) for v in np.unique(labels[labels > 0]))
-    claimed = np.zeros(labels.shape, labels.dtype)
+    # per voxel: how many bones reach it, how many of them are not barred there, and their owners
+    claimed, claimed_free = (np.zeros(labels.shape, labels.dtype) for _ in range(2))
     preferred = np.zeros(labels.shape, labels.dtype)  # the owner within the bone that ``prefer`` names
-    reached_by = np.zeros(labels.shape, np.uint8)  # how many bones reach each voxel
+    reached_by, reached_free = (np.zeros(labels.shape, np.uint8) for _ in range(2))
     for decade, members in bones.items():
         own = np.isin(labels, members)
         box = bounding_box(own, steps + 1)
@@ -758,12 +766,20 @@ def grow_rim(labels: np.ndarray, bone_like: np.ndarray, spacing, reach_mm: float
         reached = arrival > 0
         reached_by[box] += reached
         claimed[box][reached] = owner[reached]
+        bar = np.zeros(reached.shape, bool)
+        for label in set(members) & set(barred):
+            bar |= barred[label][box]
+        unbarred = reached & ~bar
+        reached_free[box] += unbarred
+        claimed_free[box][unbarred] = owner[unbarred]
         if prefer is not None:
             named = reached & (prefer[box] == decade)
             preferred[box][named] = owner[named]
     take = (reached_by == 1) & (claimed > 0)
     labels[take] = claimed[take]
-    contested = (reached_by > 1) & (preferred > 0)
+    unopposed = (reached_by > 1) & (reached_free == 1) & (claimed_free > 0)  # the others are barred there
+    labels[unopposed] = claimed_free[unopposed]
+    contested = (reached_by > 1) & (reached_free != 1) & (preferred > 0)
     labels[contested] = preferred[contested]
     return labels
 
@@ -1285,15 +1301,16 @@ def cmf_segment_array(ct: np.ndarray, spacing, seeds_kji: dict, model: Intensity
     return result, info
 
 
-def _midline_prior(params: CMFParameters, labels_by_decade: dict):
+def _midline_prior(params: CMFParameters, labels_by_decade: dict, margin_mm: float | None = None):
     """:func:`midline_costs` for ``cmf_solve``'s ``prior`` between the labels of the two innominates
-    (``labels_by_decade``: {decade: the solve's labels of that bone}), at ``bone_midline_mm``; None if it
-    is off or an innominate has no label."""
+    (``labels_by_decade``: {decade: the solve's labels of that bone}), free up to ``margin_mm`` (default
+    ``bone_midline_mm``); None if it is off or an innominate has no label."""
     left, right = labels_by_decade.get(LEFT_DECADE, ()), labels_by_decade.get(RIGHT_DECADE, ())
     if params.bone_midline_mm <= 0 or not left or not right:
         return None
     # the most that the bones stage's geodesic terms can cost, so that crossing far loses to them
-    return functools.partial(midline_costs, left=list(left), right=list(right), margin_mm=params.bone_midline_mm,
+    margin_mm = params.bone_midline_mm if margin_mm is None else margin_mm
+    return functools.partial(midline_costs, left=list(left), right=list(right), margin_mm=margin_mm,
                              ramp_mm=params.midline_ramp_mm, weight=params.beta + params.bone_competition)
 
 
@@ -1678,7 +1695,11 @@ def segment(ct: sitk.Image, seeds: dict, method: str = "cmf", **options) -> Segm
         labels, info = cmf_segment_array(crop, spacing, local, model, params, timer, probability, detached)
         if params.reclaim_mm:  # the thin plates and tips of bone the regulariser shaved off
             with timer.stage("reclaim"):
-                grow_rim(labels, probability > 0.5, spacing, params.reclaim_mm, detached)
+                # an innominate contests no bone past the prior's ramp on the other's side (session 30)
+                prior = _midline_prior(params, _labels_by_decade(local),
+                                       margin_mm=params.bone_midline_mm + params.midline_ramp_mm)
+                barred = {} if prior is None else {label: cost > 0 for label, cost in prior(labels, spacing).items()}
+                grow_rim(labels, probability > 0.5, spacing, params.reclaim_mm, detached, barred)
         if params.rim_mm:
             with timer.stage("rim"):
                 grow_rim(labels, bone_probability(crop, model) > 0.5, spacing, params.rim_mm)

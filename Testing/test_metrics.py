@@ -102,3 +102,38 @@ def test_grids_must_match():
     other = sitk.Image(4, 4, 5, sitk.sitkUInt8)
     with pytest.raises(InputError, match="grid differs"):
         metrics.evaluate(one, other)
+
+
+def test_reference_labels_keep_only_the_boundary_error():
+    """Two touching fragments swapped in part, plus bone added beside one: relabelled, the swap is gone
+    and the added voxels take the nearest fragment's label; the image keeps its spacing."""
+    reference = np.zeros((12, 12, 20), np.uint8)
+    reference[2:10, 2:10, 2:10] = 11
+    reference[2:10, 2:10, 10:18] = 12
+    test = reference.copy()
+    test[2:10, 2:10, 8:12] = 12             # the contact moved two voxels into 11
+    test[5, 5, 18] = 11                     # added bone beside 12, labelled 11
+    test[0, 5, 5] = 11                      # added bone 2 voxels above 11 (y, z at 1 mm)
+    test[2:10, 2:10, 2] = 0                 # a face of 11 missed
+    spacing = (3.0, 1.0, 1.0)
+
+    def image(array):
+        result = sitk.GetImageFromArray(array)
+        result.SetSpacing(spacing)
+        return result
+    relabelled = metrics.with_reference_labels(image(reference), image(test))
+    assert relabelled.GetSpacing() == spacing
+    array = sitk.GetArrayFromImage(relabelled)
+    expected = reference.copy()
+    expected[2:10, 2:10, 2] = 0
+    expected[5, 5, 18] = 12
+    expected[0, 5, 5] = 11
+    np.testing.assert_array_equal(array, expected)
+    # scored, the separation error is gone (11 keeps 320 of its 512 voxels, plus 2 added) and the
+    # boundary's is left
+    assert metrics.evaluate(reference, test, spacing)["fragments"][11]["dice"] == pytest.approx(
+        2 * 320 / (512 + 322))
+    scores = metrics.evaluate(image(reference), relabelled)["fragments"]
+    assert scores[11]["dice"] == pytest.approx(2 * 448 / (512 + 449))
+    assert scores[12]["dice"] == pytest.approx(2 * 512 / (512 + 513))
+    assert scores[11]["hausdorff_mm"] == pytest.approx(3.0)  # the missed face, one x voxel of 3 mm

@@ -206,6 +206,26 @@ def test_grow_rim_gives_bone_that_two_bones_reach_to_the_bone_it_was_detached_fr
     assert seg.grow_rim(labels.copy(), bone_like, (1.0, 1.0, 1.0), 10.0, prefer)[2, 2, 10] == 0
 
 
+def test_grow_rim_gives_bone_to_the_one_bone_not_barred_there():
+    """Bone that both innominates reach goes to the one not barred there (case_001's right pubic body,
+    10-56 mm right of the plane, stayed background as the left innominate reached it across the
+    symphysis too); bone that only the barred one reaches is still its own (a hemipelvis pushed inwards
+    past the plane keeps its bone)."""
+    labels = np.zeros((7, 7, 20), np.uint8)
+    labels[2:5, 2:5, 2:8] = 11
+    labels[2:5, 2:5, 12:18] = 21
+    bone_like = np.zeros(labels.shape, bool)
+    bone_like[2:5, 2:5, 1:18] = True     # four voxels of missed bone between the two (x = 8-11), one beside 11
+    barred = {11: np.zeros(labels.shape, bool)}
+    barred[11][:, :, 9:] = True          # far right of the plane, x >= 9
+    barred[11][:, :, :2] = True          # and where only 11 reaches
+    out = seg.grow_rim(labels.copy(), bone_like, (1.0, 1.0, 1.0), 10.0, barred=barred)
+    assert np.all(out[2:5, 2:5, 9:12] == 21)
+    assert np.all(out[2:5, 2:5, 8] == 0)   # both may go there and both reach it: it stays open
+    assert np.all(out[2:5, 2:5, 1] == 11)  # no other bone reaches it
+    assert np.all(seg.grow_rim(labels.copy(), bone_like, (1.0, 1.0, 1.0), 10.0)[2:5, 2:5, 8:12] == 0)
+
+
 def test_grow_rim_splits_bone_between_fragments_of_one_bone_by_first_arrival():
     labels = np.zeros((7, 7, 24), np.uint8)
     labels[2:5, 2:5, 2:8] = 11

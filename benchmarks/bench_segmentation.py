@@ -50,6 +50,63 @@ REAL_CT_DIR = REPO.parent / "shared" / "data" / "pelvic-fracture-ct"
 
 # Hand-written notes of past runs, newest first; the report carries them below its table.
 NOTES = """
+## 2026-12-21, session 30: how much of the Hausdorff distance the bone's boundary sets; no contest far past the midline
+
+**The error split (new row under HD95).** Each segmented bone voxel takes the label of its nearest true
+fragment (`metrics.with_reference_labels`): the segmentation with every fragment separated perfectly, and
+only its bone / background boundary its own. On the 30 cases this gives Dice 0.972 and Hausdorff 2.738 mm
+(median 2.24), against 4.903 (3.08) as segmented (session 29's labels). So the separation accounts for
+2.2 mm of the mean. The boundary alone is also above the 2 mm goal: 60 of the 140 fragments are within
+2 mm with perfect separation, 25 as segmented. A plain threshold of the CT, within 3 voxels of the true
+bone and relabelled the same way, does worse than the segmentation's boundary: 3.21 / 7.05 / 10.50 /
+11.43 mm at 100 / 150 / 200 / 250 HU, and no fragment is within 2 mm at 100 HU. Region-grow's boundary:
+0.918; 2.712 mm.
+
+**Where the boundary's errors over 2 mm lie** (bone against background, first 10 cases, 146 pieces):
+- 38 are small pieces of added bone at 140-260 HU just outside the truth (1-12 voxels);
+- 28 are true surfaces inside the segmentation: a crevice of the truth 1-2 voxels wide whose walls' blur
+  fills it with 250-700 HU (case_009 at [135, 175, 142-146]: 471-670 HU under cortex of 1300, beside a
+  thin spike);
+- 28 are missed pieces of true bone (the largest: case_000's 265 voxels at 717 HU, 12.7 mm);
+- 30 lie at contacts between fragments.
+
+**Measured and not adopted:**
+- The partial-volume rule also where soft tissue lies 3 steps away through the halo (the crevices'
+  halo): the sacrum goes 3.0 -> 2.2-2.4 mm in 8 cases, but innominate fragments go 1.4-2.2 -> 3.0-5.0 in
+  20; mean 4.903 -> 5.029.
+- As post-processing of the saved labels: the same crevice rule, 5.076; dropping faint protrusions
+  (voxels below the trabecular mean - 1 SD that an opening with the 6-neighbourhood removes), 4.892
+  (fragments within 2 mm 25 -> 30); both, 5.010.
+- `bone_midline_mm` 1 instead of 5: 4.900.
+- Closing the coarse fronts' domain also where a block holds a fine voxel brighter than the trabecular
+  mean: no change in 6 cases. case_001's coarse domain is connected along the thin ramus. The path there
+  is dear, not cut: each coarse block of the ramus pays its dearest fine voxel, which is an edge. Session
+  28's closing gave the front a route through flat soft tissue, which the clipped window makes cheap;
+  that is also why a closing across tissue leaks.
+
+**Change: an innominate contests no bone far past the midline.** case_001's right pubic body (4.2 k
+voxels of 21) lies 9.5-56 mm right of the mid-sagittal plane (median 19). 1.5 k of it went to the left
+innominate in the max-flow. The other 2.7 k stayed background because both innominates reach it in the
+reclaim, the left one across the symphysis. Now, in the reclaim, an innominate does not contest bone past
+the midline prior's ramp (`bone_midline_mm` + `midline_ramp_mm`, 15 mm) on the other's side. The other
+bone then takes it. Bone that only the barred one reaches stays its own. The variants, on the 9 cases
+that any of them changes (43 fragments; Hausdorff in mm):
+
+| reclaim | case_001's 21 | case_012's 21 | losses | mean of the 43 |
+|---|---|---|---|---|
+| session 29 | 47.7 | 19.1 | | 5.589 |
+| the barred bone's front does not enter past 5 mm | 12.1 | 5.8 | the 21s of case_002, case_005 and case_013 lost their own bone 5-19 mm past the plane (5.2 / 7.7 / 3.2 -> 9.5 / 16.8 / 8.5); case_016's 11 4.2 -> 16.6; case_023's 11 5.2 -> 9.8 | 5.262 |
+| no contest past 5 mm | 12.1 | 5.8 | case_016's 11 4.2 -> 16.6 (its fragment 23, pushed inwards past the plane, went to 11); case_028's 11 2.0 -> 3.0 | 4.718 |
+| no contest past 10 mm | 16.2 | 7.0 | case_016's 11 -> 15.8 | 4.843 |
+| **no contest past 15 mm (adopted)** | **21.2** | **10.0** | none | **4.761** |
+
+**Result on the 30 cases:** Hausdorff 4.903 -> **4.649 mm** (SD 5.445 -> 4.141; median 3.08; HD95 1.085),
+Dice 0.9692 -> 0.9693, success 100%; with every fragment separated perfectly, 2.738 -> 2.561 mm (the
+pubic body is now bone of its own bone's label). The real CTs are unchanged under every click draw (each
+fragment's Dice and Hausdorff distance). The same
+9 cases took 11.2 s and then 8.6 s wall per case in two runs with identical labels: on this shared machine
+wall time varies by that much from run to run.
+
 ## 2026-12-21, session 29: no closing of the fronts' domain across soft tissue; the real CTs under four click draws
 
 **Diagnosis (real 001 under click draw 5: the sacrum took 53 k voxels of the right innominate, 21 at
@@ -1189,6 +1246,11 @@ def run_case(ct: sitk.Image, truth: sitk.Image, seeds: dict, method: str, save=N
         Path(save).parent.mkdir(parents=True, exist_ok=True)
         io.write_image(save, labels, overwrite=True)
     scores = metrics.evaluate(truth, labels)
+    # the same bone with every fragment separated perfectly: the share of the error that is the boundary's
+    boundary = metrics.evaluate(truth, metrics.with_reference_labels(truth, labels))["fragments"]
+    for label, fragment in scores["fragments"].items():
+        fragment["boundary_dice"] = boundary[label]["dice"]
+        fragment["boundary_hausdorff_mm"] = boundary[label]["hausdorff_mm"]
     return {"method": method, "wall_s": wall, "cpu_s": cpu, "stages": stages, "error": error, "warnings": warnings,
             "fragments": scores["fragments"], "success": scores["success"] and error is None}, labels
 
@@ -1240,8 +1302,16 @@ def table(records: list[dict], methods: list[str]) -> str:
     row(f"Dice, simulated ({cases[methods[0]]} cases), mean +- SD over fragments", "0.92 +- 0.06", "0.90 +- 0.07",
         ">= 0.95", lambda m: _mean_sd(fragments(m, False, "dice")))
     row("Hausdorff, simulated (mm)", "2.7 +- 1.7", "4.1 +- 2.0", "<= 2.0",
-        lambda m: _mean_sd(fragments(m, False, "hausdorff_mm")).replace("+-", "+-"))
+        lambda m: _mean_sd(fragments(m, False, "hausdorff_mm")))
     row("HD95, simulated (mm)", "", "", "", lambda m: _mean_sd(fragments(m, False, "hd95_mm")))
+    def boundary(m):
+        scored = [f for r in pick(m, False) for f in r["fragments"].values()]
+        if not scored or any("boundary_hausdorff_mm" not in f for f in scored):
+            return "-"
+        hds = [f["boundary_hausdorff_mm"] for f in scored]
+        return f"{np.mean([f['boundary_dice'] for f in scored]):.3f}; {_mean_sd(hds)}; {np.median(hds):.2f}"
+    row("... the same bone with every fragment separated perfectly (the boundary's share): Dice; Hausdorff; "
+        "its median (mm)", "", "", "", boundary)
     row("success rate (every fragment Dice > 0.70)", "96%", "91%", ">= 99%",
         lambda m: f"{100 * np.mean([r['success'] for r in pick(m, False)]):.0f}%" if pick(m, False) else "-")
     row("Dice per fragment, real fracture CTs (mean; min)", "0.87-0.95 (clinical)", "", ">= 0.93",
