@@ -68,21 +68,23 @@ bone and relabelled the same way, does worse than the segmentation's boundary: 3
   fills it with 250-700 HU (case_009 at [135, 175, 142-146]: 471-670 HU under cortex of 1300, beside a
   thin spike);
 - 28 are missed pieces of true bone (the largest: case_000's 265 voxels at 717 HU, 12.7 mm);
+- 22 are surfaces of the segmentation inside the true bone (a notch or hole it leaves);
 - 30 lie at contacts between fragments.
 
 **Measured and not adopted:**
 - The partial-volume rule also where soft tissue lies 3 steps away through the halo (the crevices'
-  halo): the sacrum goes 3.0 -> 2.2-2.4 mm in 8 cases, but innominate fragments go 1.4-2.2 -> 3.0-5.0 in
-  20; mean 4.903 -> 5.029.
+  halo): the sacrum goes 3.0 -> 2.2-2.4 mm in 8 cases, but 21 innominate fragments go from 1.4-2.2 to
+  2.0-5.0 mm, and some further ones get worse by up to 6.6 mm (case_023's 22, 4.1 -> 10.7); mean 4.903 ->
+  5.029.
 - As post-processing of the saved labels: the same crevice rule, 5.076; dropping faint protrusions
   (voxels below the trabecular mean - 1 SD that an opening with the 6-neighbourhood removes), 4.892
   (fragments within 2 mm 25 -> 30); both, 5.010.
 - `bone_midline_mm` 1 instead of 5: 4.900.
 - Closing the coarse fronts' domain also where a block holds a fine voxel brighter than the trabecular
   mean: no change in 6 cases. case_001's coarse domain is connected along the thin ramus. The path there
-  is dear, not cut: each coarse block of the ramus pays its dearest fine voxel, which is an edge. Session
-  28's closing gave the front a route through flat soft tissue, which the clipped window makes cheap;
-  that is also why a closing across tissue leaks.
+  is dear, not cut: each coarse block of the ramus pays its dearest fine voxel, which is an edge. The
+  closing before session 29 gave the front a route through flat soft tissue, which the clipped window
+  makes cheap; that is also why a closing across tissue leaks.
 
 **Change: an innominate contests no bone far past the midline.** case_001's right pubic body (4.2 k
 voxels of 21) lies 9.5-56 mm right of the mid-sagittal plane (median 19). 1.5 k of it went to the left
