@@ -85,6 +85,8 @@ bone and relabelled the same way, does worse than the segmentation's boundary: 3
   is dear, not cut: each coarse block of the ramus pays its dearest fine voxel, which is an edge. The
   closing before session 29 gave the front a route through flat soft tissue, which the clipped window
   makes cheap; that is also why a closing across tissue leaks.
+- The existing `fine_geodesic` option (D2 from a fast marching at the CT's resolution): cases 001, 003
+  and 026 break (Dice down to 0.21-0.83, case_003's sacrum 0.540).
 
 **Change: an innominate contests no bone far past the midline.** case_001's right pubic body (4.2 k
 voxels of 21) lies 9.5-56 mm right of the mid-sagittal plane (median 19). 1.5 k of it went to the left
