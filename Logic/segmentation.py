@@ -1064,9 +1064,10 @@ def tissue_top_hu(model: IntensityModel) -> float:
 
 def front_domain(probability: np.ndarray, model: IntensityModel) -> np.ndarray:
     """Where the geodesic fronts may move: P(bone) >= 0.1, and above what the model gives soft tissue one
-    SD above its mean (:func:`tissue_top_hu`). A wide trabecular component (adapted to fatty marrow around the clicks) lifts soft
-    tissue's P(bone) above 0.1: real CT 001's 0-100 HU have 0.175, and the sacrum's front ran through the
-    soft tissue into the right ilium, whose own front, from one click, arrived later (session 28)."""
+    SD above its mean (:func:`tissue_top_hu`). A wide trabecular component (adapted to fatty marrow around
+    the clicks) lifts soft tissue's P(bone) above 0.1: real CT 001's 0-100 HU have 0.175, and the sacrum's
+    front ran through the soft tissue into the right ilium, whose own front, from one click, arrived later
+    (session 28)."""
     tissue = float(bone_probability(np.array([tissue_top_hu(model)], np.float32), model)[0])
     return (probability >= 0.1) & (probability > tissue)
 
@@ -1698,7 +1699,8 @@ def segment(ct: sitk.Image, seeds: dict, method: str = "cmf", **options) -> Segm
                 # an innominate contests no bone past the prior's ramp on the other's side (session 30)
                 prior = _midline_prior(params, _labels_by_decade(local),
                                        margin_mm=params.bone_midline_mm + params.midline_ramp_mm)
-                barred = {} if prior is None else {label: cost > 0 for label, cost in prior(labels, spacing).items()}
+                barred = {} if prior is None else {label: cost > 0
+                                                   for label, cost in prior(labels, spacing).items()}
                 grow_rim(labels, probability > 0.5, spacing, params.reclaim_mm, detached, barred)
         if params.rim_mm:
             with timer.stage("rim"):
