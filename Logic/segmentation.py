@@ -51,7 +51,8 @@ benchmark (session 13, benchmarks/results/segmentation.md). Where two cortices p
 wide window shows one clipped plateau, along which a front ran from one bone into a thin plate of the
 other; but their meeting shows as a thin sheet darker than both (about 600 HU between cortices of 1300),
 so the bones stage's local cost also grows with the :func:`valley_depth` (``bone_valley_hu``,
-``valley_scale_hu``; session 20). At the symphysis a click next to the contact lets one innominate's
+``valley_scale_hu``; session 20), on top of the gradient's cost, which an edge beside the valley may
+already have taken to its cap (``valley_cap``; session 31). At the symphysis a click next to the contact lets one innominate's
 front into the other's pubic ramus before that bone's own front arrives along it, so each innominate
 also pays for lying more than ``bone_midline_mm`` past the mid-sagittal plane, which is estimated from
 the pointwise labelling (:func:`midline_costs`; also when all labels are solved at once; session 21);
@@ -903,13 +904,14 @@ class CMFParameters:
     bone_competition: float = 0.5      # bones stage: a bone pays this x (1 - exp(-(T_n - T_min) / L))
     bone_fine_barriers: bool = True    # bones stage: a coarse voxel's geodesic cost is its dearest fine voxel's
     bone_valley_hu: float = 300.0      # bones stage: the geodesic also pays for valleys deeper than this (0: off)
-    valley_scale_hu: float = 50.0      # ... exp((depth - bone_valley_hu) / this) more per mm (valley_depth)
+    valley_scale_hu: float = 30.0      # ... exp((depth - bone_valley_hu) / this) more per mm (valley_depth)
+    valley_cap: float = 8.0            # ... up to e^this, on top of the gradient's e^max_edge
     fragment_valleys: bool = True      # fragments stage: the geodesic pays for valleys deeper than bone_valley_hu too
     fragment_valley_solid_mm: float = 3.0  # ... where bone goes on this far past the valley (0: anywhere; valley_depth)
     bone_midline_mm: float = 5.0       # an innominate may cross the mid-sagittal plane this far free (0: off)
     midline_ramp_mm: float = 10.0      # ... then pays more over this many mm (midline_costs)
     contest_margin_mm: float = np.inf  # a fragment competes where its T is within this of the nearest's
-    max_edge: float = 8.0              # cap of the geodesic's exponent (local cost <= e^8)
+    max_edge: float = 8.0              # cap of the geodesic's gradient exponent (local cost <= e^8 before valleys)
     partial_volume_occupancy: float | None = 0.5  # bone fraction a surface voxel needs (None: off)
     partial_volume_cortex_sd: float = 1.0  # ... beside cortex denser than cortical mean - this many SD
     reclaim_mm: float = 120.0          # labels then take the bone (by D1) they reach within this (0: off; grow_rim)
@@ -1015,9 +1017,10 @@ def seed_distances(ct: np.ndarray, spacing, seeds_kji: dict, probability: np.nda
     ``ct`` is the block mean; each block's local cost is then its dearest fine voxel's, so that a gap or a
     dense ridge thinner than a block stays a barrier - or, with ``fine_valleys``, only the valley term is
     the block's largest fine one, the gradient term the block mean's. ``valley_hu`` > 0: the local cost is
-    also multiplied by ``exp((d - valley_hu) / valley_scale_hu)`` where the :func:`valley_depth` d (of the CT
-    up to the cortical mean + 2 SD; with bone going on ``valley_solid_mm`` past it, if > 0) exceeds
-    ``valley_hu``: the thin darker sheet where two cortices press together, which the window's top hides.
+    also multiplied by ``exp((d - valley_hu) / valley_scale_hu)``, at most ``exp(valley_cap)``, where the
+    :func:`valley_depth` d (of the CT up to the cortical mean + 2 SD; with bone going on ``valley_solid_mm``
+    past it, if > 0) exceeds ``valley_hu``: the thin darker sheet where two cortices press together, which
+    the window's top hides.
     ``inf`` where the front does not reach (or beyond ``stop``)."""
     low = model.soft_tissue[1]
     _, cortical_mean, cortical_sd = model.cortical
@@ -1043,7 +1046,7 @@ def seed_distances(ct: np.ndarray, spacing, seeds_kji: dict, probability: np.nda
             exponent = _cost_exponent(ct, spacing, low, high, params)
             if valley is not None:
                 excess = _block_max(_valley_excess(fine_ct, fine_spacing, low, valley, params), factors)
-                exponent = np.minimum(exponent + excess, np.float32(params.max_edge))
+                exponent = exponent + excess
     # one-voxel holes closed, but never across soft tissue: the closing bridged real CT 001's sacroiliac
     # joint space (1-2 coarse voxels between fatty bone), and the sacrum's front took the ilium (session 29)
     domain = ndimage.binary_closing(bone_like, np.ones((3, 3, 3), bool), border_value=0)
@@ -1075,21 +1078,24 @@ def front_domain(probability: np.ndarray, model: IntensityModel) -> np.ndarray:
 def _cost_exponent(ct: np.ndarray, spacing, low: float, high: float, params: CMFParameters,
                    valley: tuple | None = None) -> np.ndarray:
     """|grad I_w| / s_w of the geodesic's local cost exp(.), I_w = ``ct`` clipped to [low, high], capped at
-    ``max_edge``; with ``valley`` (see :func:`_valley_excess`) also + its valley excess."""
+    ``max_edge``; with ``valley`` (see :func:`_valley_excess`) also + its valley excess, capped on its own:
+    under one shared cap a valley cost nothing more where an edge already took the gradient term to the cap
+    (every block of a thin plate, under the bones stage's fine barriers; session 31)."""
     gradient = gradient_magnitude(np.clip(ct, low, high), spacing, max(params.gradient_sigma_mm, 0.5 * max(spacing)))
-    exponent = gradient / np.float32(params.distance_gradient_scale)
+    exponent = np.minimum(gradient / np.float32(params.distance_gradient_scale), np.float32(params.max_edge))
     if valley is not None:
         exponent += _valley_excess(ct, spacing, low, valley, params)
-    return np.minimum(exponent, np.float32(params.max_edge))
+    return exponent
 
 
 def _valley_excess(ct: np.ndarray, spacing, low: float, valley: tuple, params: CMFParameters) -> np.ndarray:
-    """(d - threshold) / ``valley_scale_hu`` where the :func:`valley_depth` d of ``ct`` clipped to [low, top]
-    (counted where bone goes on ``solid_mm`` past the valley, if > 0) exceeds the threshold, else 0
-    (``valley`` = (top HU, threshold HU, solid_mm))."""
+    """(d - threshold) / ``valley_scale_hu``, at most ``valley_cap``, where the :func:`valley_depth` d of
+    ``ct`` clipped to [low, top] (counted where bone goes on ``solid_mm`` past the valley, if > 0) exceeds
+    the threshold, else 0 (``valley`` = (top HU, threshold HU, solid_mm))."""
     top, threshold, solid_mm = valley
     depth = valley_depth(ct, spacing, low, top, solid_mm)
-    return np.maximum(depth - np.float32(threshold), 0) / np.float32(params.valley_scale_hu)
+    excess = np.maximum(depth - np.float32(threshold), 0) / np.float32(params.valley_scale_hu)
+    return np.minimum(excess, np.float32(params.valley_cap))
 
 
 def valley_depth(ct: np.ndarray, spacing, low: float, high: float, solid_mm: float = 0.0) -> np.ndarray:

@@ -521,6 +521,22 @@ def test_the_bones_geodesic_pays_for_the_valley_between_pressed_cortices():
     assert arrival(valley, 0.0) == pytest.approx(arrival(ridge, 0.0), rel=0.05)
 
 
+def test_a_valley_stays_dear_where_the_gradient_term_is_at_its_cap():
+    """Where the contact between pressed cortices meets the bone's surface, the edge to soft tissue
+    alone takes the gradient term to ``max_edge``; the valley's excess comes on top of it (capped on its
+    own at ``valley_cap``) instead of vanishing under one shared cap, so a front running along the
+    surface still pays for crossing the contact. Elsewhere along that surface nothing is added."""
+    model = seg.load_intensity_model()
+    params = seg.CMFParameters()
+    high = model.trabecular[1] + params.distance_window_sd * model.trabecular[2]
+    valley = (model.cortical[1] + 2.0 * model.cortical[2], 300.0, 0.0)
+    exponent = seg._cost_exponent(_pressed_cortices(), (1.0, 1.0, 1.0), model.soft_tissue[1], high, params, valley)
+    excess = (1300.0 - 650.0 - 300.0) / params.valley_scale_hu
+    contact, surface = (10, 2, 22), (10, 2, 10)
+    assert exponent[contact] == pytest.approx(params.max_edge + min(excess, params.valley_cap), abs=0.05)
+    assert exponent[surface] == pytest.approx(params.max_edge)
+
+
 def _pressed_fragments(valley_hu: float):
     """A bar broken across x = 44 mm into fragments 11 and 12 whose cortices (1300 HU, 2 voxels) press
     together there, a one-voxel sheet of ``valley_hu`` between them, beside an unbroken bar (the sacrum,

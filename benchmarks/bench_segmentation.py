@@ -50,6 +50,52 @@ REAL_CT_DIR = REPO.parent / "shared" / "data" / "pelvic-fracture-ct"
 
 # Hand-written notes of past runs, newest first; the report carries them below its table.
 NOTES = """
+## 2026-12-21, session 31: the valley between pressed cortices is dearer, and no longer hidden under the gradient's cap
+
+**Diagnosis (case_003: the sacrum took 9.0 k voxels of fragment 22, sacrum 28.5 mm, 22 15.5 mm).** The
+bones stage's pointwise labelling already gave the piece to the sacrum (1128 of its 1134 coarse voxels),
+so the max-flow only kept it. Inside the pipeline's crop, the sacrum's front entered the piece at T 191
+(median 16.4 k) and 22's own front at T 2148 (median 17.8 k), although 22's clicks lie 3-6 mm from it.
+The piece is a thin plate: under the bones stage's fine barriers every coarse block of it holds an edge,
+so its gradient term is at the cap (e^8 per mm) for every front. The pressed sacroiliac contact beside
+it (841 HU at the contact against 1360-1430 one voxel in) is a valley 400-550 HU deep, which cost only
+exp((500 - 300) / 50) = e^4 per mm, and where an edge was next to it, nothing at all: the valley's excess
+was added to the gradient term under one shared cap. So crossing the joint was cheaper than walking
+the bone's own plate.
+
+**Change.** The valley's excess is capped on its own (`valley_cap`, e^8) and added to the capped
+gradient term, and it rises faster (`valley_scale_hu` 50 -> 30). The threshold stays 300 HU. Test: where
+the contact meets the bone's surface, the edge alone takes the gradient term to the cap, and the valley
+still adds its excess there; it adds nothing elsewhere along the surface.
+
+The variants, on the 30 cases (140 fragments):
+
+| variant | Hausdorff mean (median), mm | Dice | what moved |
+|---|---|---|---|
+| session 30 | 4.649 (3.08) | 0.9693 | |
+| valley scale 30 HU | 4.402 (3.00) | 0.9701 | case_003's 1 / 22: 28.5 / 15.5 -> 8.4 / 5.1; no losses |
+| valley scale 20 HU | 4.418 (3.16) | 0.9701 | as 30, but case_003's 11 4.1 -> 5.5, case_005's 1 4.5 -> 5.1 |
+| valley capped on its own (scale 50) | 4.498 (3.00) | 0.9694 | case_022's 21 10.4 -> 2.2 (its 47-voxel island of thin bone), case_012's 21 10.0 -> 7.3, case_016's 11 4.2 -> 2.2; no losses |
+| **both: capped on its own, scale 30 (adopted)** | **4.174 (3.00)** | **0.9703** | the gains of both; no fragment worse by more than 0.5 mm |
+| both, scale 20 | 4.188 (3.00) | 0.9703 | case_003's 11 / 21 2.4 / 2.2 -> 5.5 / 4.5 |
+| both, threshold 250 HU | 4.112 (3.00) | 0.9704 | case_029's 21 / 1 9.0 / 7.7 -> 2.8 / 3.5, but case_003's 11 / 21 -> 5.5 / 4.5 |
+| both, threshold 200 HU | 4.348 (3.00) | 0.9699 | case_016's 21 / 22 swap: 5.9 / 6.1 -> 25.5 / 23.7 |
+
+I kept the 300 HU threshold. 250 HU is 0.06 mm better on the mean, but it moves fragments both ways,
+and 200 HU breaks case_016: the threshold sits near a cliff there. The real CTs under click draws 4-7
+give every fragment the same Dice and Hausdorff distance with the adopted change as before it.
+
+**Measured and not adopted:** the fragments stage's edge weight g from the CT under the geodesic's flat
+window (clipped at the trabecular mean), so that a cut between one bone's fragments would not follow the
+cheap cortex / marrow edges inside the bone: 4.649 -> 5.020 mm (case_017's 21 5.4 -> 25.1, case_023's 22
+4.1 -> 12.0). Those edges help the cut more often than they mislead it.
+
+**What is left of the same-bone swaps (case_026's 11 / 12 at 21.0 / 14.8, case_014's 22 / 21 at 15.7 /
+12.8).** The contact between the fragments shows nothing in the CT: HU 545 at it against 465-527 two to
+five voxels in, on both sides (case_026). In the fragments stage the piece's arrival times are T_11 49.8
+and T_12 55.4 (medians; T_11 is smaller in 79% of its coarse voxels), so D2 differs by 0.001 there and
+the regulariser places the cut.
+
 ## 2026-12-21, session 30: how much of the Hausdorff distance the bone's boundary sets; no contest far past the midline
 
 **The error split (new row under HD95).** Each segmented bone voxel takes the label of its nearest true
