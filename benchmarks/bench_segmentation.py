@@ -96,6 +96,17 @@ five voxels in, on both sides (case_026). In the fragments stage the piece's arr
 and T_12 55.4 (medians; T_11 is smaller in 79% of its coarse voxels), so D2 differs by 0.001 there and
 the regulariser places the cut.
 
+case_006's 21, now the largest swap between two bones (12.9 mm: 0.9 k voxels of the sacrum), is the same
+kind: the pressed sacroiliac contact shows no valley there (880 HU at it, 860 one voxel in), a click of
+each bone lies 3 voxels apart across it, and the two fronts reach the piece equally late (T medians 3081
+and 3090).
+
+**Measured and not adopted: a longer reclaim reach** (`reclaim_mm` 300 instead of 120). Only case_000's
+21 changes (12.7 -> 5.7 mm: 721 voxels of its wing lay beyond 120 face steps of free bone), mean 4.174 ->
+4.124 mm, reclaim time unchanged (0.66 s). The reach is also what bounds a label's crawl through bone-like
+voxels into a bone nobody clicked (a femoral head, the fifth lumbar vertebra). Neither bench has those
+bones (the real CTs are the masked pelvic bones), so that risk cannot be measured here; the reach stays.
+
 ## 2026-12-21, session 30: how much of the Hausdorff distance the bone's boundary sets; no contest far past the midline
 
 **The error split (new row under HD95).** Each segmented bone voxel takes the label of its nearest true
