@@ -52,12 +52,12 @@ wide window shows one clipped plateau, along which a front ran from one bone int
 other; but their meeting shows as a thin sheet darker than both (about 600 HU between cortices of 1300),
 so the bones stage's local cost also grows with the :func:`valley_depth` (``bone_valley_hu``,
 ``valley_scale_hu``; session 20), on top of the gradient's cost, which an edge beside the valley may
-already have taken to its cap (``valley_cap``; session 31). At the symphysis a click next to the contact lets one innominate's
-front into the other's pubic ramus before that bone's own front arrives along it, so each innominate
-also pays for lying more than ``bone_midline_mm`` past the mid-sagittal plane, which is estimated from
-the pointwise labelling (:func:`midline_costs`; also when all labels are solved at once; session 21);
-where it pays, it takes no piece cut loose from the other's seeds either (:func:`keep_seeded_components`;
-session 26).
+already have taken to its cap (``valley_cap``; session 31). At the symphysis a click next to the
+contact lets one innominate's front into the other's pubic ramus before that bone's own front arrives
+along it, so each innominate also pays for lying more than ``bone_midline_mm`` past the mid-sagittal
+plane, which is estimated from the pointwise labelling (:func:`midline_costs`; also when all labels are
+solved at once; session 21); where it pays, it takes no piece cut loose from the other's seeds either
+(:func:`keep_seeded_components`; session 26).
 Then each broken bone's fragments are separated inside that bone alone, under the window that stops at
 the trabecular mean (``bones_first``, :func:`cmf_segment_array`), where the front also pays for the
 valley between two fragments' pressed cortices, each coarse block for its deepest fine one
@@ -1045,8 +1045,7 @@ def seed_distances(ct: np.ndarray, spacing, seeds_kji: dict, probability: np.nda
         else:  # block maxima of the gradient term too would make every block of a thin plate dear
             exponent = _cost_exponent(ct, spacing, low, high, params)
             if valley is not None:
-                excess = _block_max(_valley_excess(fine_ct, fine_spacing, low, valley, params), factors)
-                exponent = exponent + excess
+                exponent += _block_max(_valley_excess(fine_ct, fine_spacing, low, valley, params), factors)
     # one-voxel holes closed, but never across soft tissue: the closing bridged real CT 001's sacroiliac
     # joint space (1-2 coarse voxels between fatty bone), and the sacrum's front took the ilium (session 29)
     domain = ndimage.binary_closing(bone_like, np.ones((3, 3, 3), bool), border_value=0)
