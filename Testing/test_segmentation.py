@@ -529,9 +529,9 @@ def test_a_valley_stays_dear_where_the_gradient_term_is_at_its_cap():
     model = seg.load_intensity_model()
     params = seg.CMFParameters()
     high = model.trabecular[1] + params.distance_window_sd * model.trabecular[2]
-    valley = (model.cortical[1] + 2.0 * model.cortical[2], 300.0, 0.0)
+    valley = (model.cortical[1] + 2.0 * model.cortical[2], params.bone_valley_hu, 0.0)
     exponent = seg._cost_exponent(_pressed_cortices(), (1.0, 1.0, 1.0), model.soft_tissue[1], high, params, valley)
-    excess = (1300.0 - 650.0 - 300.0) / params.valley_scale_hu
+    excess = (1300.0 - 650.0 - params.bone_valley_hu) / params.valley_scale_hu
     contact, surface = (10, 2, 22), (10, 2, 10)
     assert exponent[contact] == pytest.approx(params.max_edge + min(excess, params.valley_cap), abs=0.05)
     assert exponent[surface] == pytest.approx(params.max_edge)

@@ -1366,11 +1366,12 @@ def table(records: list[dict], methods: list[str]) -> str:
         lambda m: _mean_sd(fragments(m, False, "hausdorff_mm")))
     row("HD95, simulated (mm)", "", "", "", lambda m: _mean_sd(fragments(m, False, "hd95_mm")))
     def boundary(m):
-        scored = [f for r in pick(m, False) for f in r["fragments"].values()]
-        if not scored or any("boundary_hausdorff_mm" not in f for f in scored):
+        if any("boundary_hausdorff_mm" not in f for r in pick(m, False) for f in r["fragments"].values()):
+            return "-"  # records from before session 30 lack it
+        hds = fragments(m, False, "boundary_hausdorff_mm")
+        if not hds:
             return "-"
-        hds = [f["boundary_hausdorff_mm"] for f in scored]
-        return f"{np.mean([f['boundary_dice'] for f in scored]):.3f}; {_mean_sd(hds)}; {np.median(hds):.2f}"
+        return f"{np.mean(fragments(m, False, 'boundary_dice')):.3f}; {_mean_sd(hds)}; {np.median(hds):.2f}"
     row("... the same bone with every fragment separated perfectly (the boundary's share): Dice; Hausdorff; "
         "its median (mm)", "", "", "", boundary)
     row("success rate (every fragment Dice > 0.70)", "96%", "91%", ">= 99%",
