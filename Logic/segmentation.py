@@ -105,8 +105,9 @@ all in the two cases where such a swap sets a fragment's Hausdorff distance abov
 **Region-grow (baseline, Fornaro et al. 2010).** Adaptive (Otsu) threshold of cortical bone in the region
 of interest, region growing of trabecular bone from it (HU above a threshold adapted to the seeds'
 surroundings, connected to the cortex), hole filling, then graph-cut separation of the fragments from one
-seed each (a min-cut whose edges are cheap through dark voxels - joint spaces, fracture gaps - with a
-weak distance-to-seed term, solved on a 2 mm grid with the same max-flow code).
+seed each, or from every click with ``one_seed=False`` (a min-cut whose edges are cheap through dark
+voxels - joint spaces, fracture gaps - with a weak distance-to-seed term, solved on a 2 mm grid with the
+same max-flow code).
 
 Bad input raises :class:`InputError` with one line: a seed outside the image or in air (< -500 HU), one
 voxel seeded with two labels, a label without seeds, a label that comes out empty (e.g. seeded only in
@@ -1524,6 +1525,7 @@ class RegionGrowParameters:
     data_weight: float = 16.0          # per mm, as for CMF
     distance_scale_mm: float = 30.0    # distance-to-seed term T / (T + scale), T in bone (mm)
     coarse_mm: float = 2.0             # the fragments are separated on this grid
+    one_seed: bool = True              # the study's protocol: the cut from each label's first seed (else all)
     roi_margin_mm: float = 6.0
     cc: float = 0.3
     max_iterations: int = 300
@@ -1548,7 +1550,8 @@ def region_grow_array(ct: np.ndarray, spacing, seeds_kji: dict, model: Intensity
     """The multi-step baseline on a ROI array: (1) cortical bone by Otsu's threshold of the body's HU,
     (2) trabecular bone grown from the cortex and the seeds through voxels above a threshold learned
     around the seeds, cavities filled, (3) fragments separated by a multi-label min-cut on the bone from
-    the first seed of each label (edge weights from the CT gradient, a weak distance-to-seed term). Returns ``(labels uint8, info)``."""
+    the first seed of each label, or all its seeds without ``one_seed`` (edge weights from the CT gradient,
+    a weak distance-to-seed term). Returns ``(labels uint8, info)``."""
     timer = timer or StageTimer()
     spacing = np.asarray(spacing, float)
     values = np.array([0] + list(seeds_kji), np.uint8)
@@ -1595,8 +1598,9 @@ def region_grow_array(ct: np.ndarray, spacing, seeds_kji: dict, model: Intensity
         if shared:
             contested = np.isin(pieces, shared)
             competing = set().union(*(owners[piece] for piece in shared))
-            # each label's first seed in the bone (a click in fatty marrow or soft tissue starts nothing)
-            in_bone = {k: v[bone[tuple(v.T)]] for k, v in seeds_kji.items() if k in competing}
+            # each label's seeds in the bone (a click in fatty marrow or soft tissue starts nothing)
+            in_bone = {k: v[bone[tuple(v.T)]][:1 if params.one_seed else None] for k, v in seeds_kji.items()
+                       if k in competing}
             cut, info = _graph_cut(ct, contested, in_bone, trabecular_hu, float(np.median(around)), spacing, params)
             cut = np.array([index[k] for k in [0] + [k for k in seeds_kji if k in competing]], np.uint8)[cut]
             fragments[contested] = cut[contested]
@@ -1609,27 +1613,27 @@ def region_grow_array(ct: np.ndarray, spacing, seeds_kji: dict, model: Intensity
 
 def _graph_cut(ct: np.ndarray, bone: np.ndarray, seeds_kji: dict, low_hu: float, bone_hu: float, spacing,
                params: RegionGrowParameters) -> tuple[np.ndarray, dict]:
-    """Label indices on ``bone`` from the first seed of each label: a multi-label min-cut on a grid of
+    """Label indices on ``bone`` from each label's seeds: a multi-label min-cut on a grid of
     ``coarse_mm`` whose edges are cheap through dark voxels (joint spaces, fracture gaps: HU near the
     region-growing threshold ``low_hu``, dear at the seeds' typical ``bone_hu`` and above), with a weak
-    term of the distance to the seed within the bone, T / (T + scale)."""
+    term of the distance to the nearest seed within the bone, T / (T + scale)."""
     factors = [max(1, int(round(params.coarse_mm / h))) for h in spacing[::-1]]
     coarse_spacing = spacing * np.array(factors[::-1])
     coarse_bone = _block_mean(bone.astype(np.float32), factors) >= 0.5
     coarse_ct = _block_mean(ct, factors)
-    first = {k: (v[0] // factors)[None] for k, v in seeds_kji.items()}  # one seed per fragment
-    count = len(first) + 1
+    starts = {k: np.unique(v // factors, axis=0) for k, v in seeds_kji.items()}
+    count = len(starts) + 1
     costs = np.zeros((count,) + coarse_bone.shape, np.float32)
     speed = coarse_bone.astype(np.float32)
-    for i, voxels in enumerate(first.values(), start=1):
+    for i, voxels in enumerate(starts.values(), start=1):
         speed[tuple(voxels.T)] = 1.0
         distance = geodesic_distance(speed, coarse_spacing, voxels)
         distance = np.where(np.isfinite(distance), distance, 1e30)
         costs[i] = distance / (distance + params.distance_scale_mm)
-    _hard_seeds(costs, first)
+    _hard_seeds(costs, starts)
     weight = (np.clip((coarse_ct - low_hu) / max(bone_hu - low_hu, 1.0), 0.01, 1.0) ** 3).astype(np.float32)
     free = coarse_bone.copy()
-    for voxels in first.values():
+    for voxels in starts.values():
         free[tuple(voxels.T)] = False
     initial = np.argmin(costs, axis=0).astype(np.uint8)
     candidates = np.ones(costs.shape, bool)

@@ -630,6 +630,23 @@ def test_region_grow_cuts_from_a_seed_in_bone_when_the_first_click_is_not():
     assert metrics.evaluate(labels, result.labels)["min_dice"] >= 0.8
 
 
+def test_region_grow_cuts_from_every_click_unless_told_one_seed():
+    """Two fragments of one bar of bone pressed together without an image cue at x = 24 mm: from one
+    seed each (the study's protocol) the cut falls midway between the first clicks, x = 16; given every
+    click (``one_seed=False``) it falls between the two clicks beside the contact."""
+    ct = np.full((20, 20, 48), 40.0, np.float32)
+    ct[4:16, 4:16, 4:44] = 320.0
+    ct = ndimage.gaussian_filter(ct, 0.6)
+    truth = np.zeros(ct.shape, np.uint8)
+    truth[4:16, 4:16, 4:24], truth[4:16, 4:16, 24:44] = 1, 2
+    image, labels = sitk.GetImageFromArray(ct), sitk.GetImageFromArray(truth)
+    clicks = {1: np.array([[6.0, 10.0, 10.0], [22.0, 10.0, 10.0]]), 2: np.array([[26.0, 10.0, 10.0]])}  # x, y, z
+    first_only = metrics.evaluate(labels, seg.segment(image, clicks, "region-grow").labels)
+    every = metrics.evaluate(labels, seg.segment(image, clicks, "region-grow", one_seed=False).labels)
+    assert first_only["fragments"][1]["dice"] < 0.85
+    assert every["min_dice"] >= 0.9  # the 2 mm grid of the cut
+
+
 def test_bones_first_keeps_each_bones_fragments_inside_that_bone(phantom):
     """The two stages compose: the fragments of the broken innominate (11, 12) fill the region the
     bones stage gives the innominate, and the unbroken sacrum keeps its region unchanged."""

@@ -1,7 +1,9 @@
 """Fragment segmentation accuracy and time (issue 4): CMF against the region-grow baseline.
 
-    python benchmarks/bench_segmentation.py [--cases 30] [--workers 2] [--methods cmf,region-grow]
-                                            [--real] [--out benchmarks/results/segmentation.md]
+    python benchmarks/bench_segmentation.py [--cases 30] [--workers 2] [--methods cmf,region-grow,region-grow-every-click]
+                                            [--no-real | --real-only] [--real-draws 4,5,6,7] [--only 3,12]
+                                            [--option NAME=VALUE] [--save DIR] [--corrective]
+                                            [--out benchmarks/results/segmentation.md]
 
 Simulated cases: subject k of the built-in 1 mm atlas (40 subjects, seed 0), fractured by
 ``simulate_fracture`` in category ``CATEGORIES[k % 3]`` (so every category gets a third of the cases),
@@ -22,7 +24,9 @@ contact clicks along where it touches another fragment.
 
 Cases are segmented one at a time (SimpleITK's filters use every core, numpy one); the table reports
 Dice, Hausdorff distance and HD95 per fragment (mean +- SD over fragments), the success rate (cases with
-every fragment Dice > 0.70), and seconds per case (wall clock and this process's CPU time).
+every fragment Dice > 0.70), and seconds per case (wall clock and this process's CPU time). Methods:
+``cmf``; ``region-grow``, the study's baseline, whose graph cut starts from each fragment's first click
+as in Fornaro et al.; ``region-grow-every-click``, the same baseline given every click that CMF gets.
 """
 
 from __future__ import annotations
@@ -50,6 +54,46 @@ REAL_CT_DIR = REPO.parent / "shared" / "data" / "pelvic-fracture-ct"
 
 # Hand-written notes of past runs, newest first; the report carries them below its table.
 NOTES = """
+## 2026-12-22, session 32: the baseline given every click; five levers on the separation measured, none adopted
+
+**The baseline under the same clicks.** The study's region-grow cuts the fragments apart from one seed
+each (Fornaro et al.), so on these cases it got the first click of each fragment and CMF all of them.
+A new method column, `region-grow-every-click` (`RegionGrowParameters.one_seed = False`), gives the
+baseline's min-cut every click. On the 30 cases: Dice 0.676 -> 0.862 +- 0.098, success 10% -> 63%,
+Hausdorff 59.3 -> 22.4 mm (median 51.2 -> 14.8); the bone / background boundary is the same (Dice 0.918
+with every fragment separated perfectly), so only the separation changes. On the real CTs (the bench's
+draw), Dice per fragment 0.744 (min 0.379) -> 0.934 (min 0.833). The study's baseline: 0.90 +- 0.07, 91%.
+Its warnings name clicks overruled by a neighbour's in the same 2 mm block of the cut. CMF is the same
+as in session 31, to every fragment's score.
+
+**Where the separation's share of the Hausdorff distance lies** (session 31's labels, re-run: the same
+figures). It adds 1.73 mm to the mean; 58 fragments lose more than 0.3 mm to it, 37 are over 2 mm only
+because of it. Its pieces are 50-1000 voxels at a contact, 2-7 mm deep, mostly dense bone (900-1300 HU),
+and in each the other fragment's contact click lies 2-3 mm away: both sides' clicks sit next to the
+contact. Inside such a piece the fragments stage's arrival times are alike (case_016's 21 / 22: T 52 /
+45; case_026's 11 / 12: 50 / 55), because the trabecular texture costs e^1.3-e^2.7 per mm: D2 has
+saturated a few mm from every click (1 - exp(-50 / 20) = 0.92), and the regulariser places the cut. A
+nearest-click (Euclidean) partition is worse than the segmentation in those zones (70-80% right
+against 91-94%).
+
+Measured on the 30 cases (140 fragments; mean Hausdorff 4.174 mm with the defaults):
+
+| lever | Hausdorff mean, mm | what moved |
+|---|---|---|
+| bones stage: release 2 mm instead of 3 (`bone_seed_release_mm`) | 4.354 | case_003's 1: 7.9 -> 3.0, but its 11 2.4 -> 12.4, case_005's 21 7.7 -> 11.6, case_023's 22 4.1 -> 8.3 |
+| bones stage: a click's release only on its side of the bisector with other bones' clicks | 4.177 | no fragment by more than 0.5 mm |
+| fine level: fragments compete 4 coarse voxels into bone instead of 2 (`fragment_band`) | 4.174 | case_016's 22 6.8 -> 6.1, case_025's 23 5.4 -> 6.0 |
+| fragments stage: s_w 30 HU/mm instead of 15 (texture half as dear) | 4.614 | case_005's 21 / 22 7.7 / 5.1 -> 2.8 / 2.8; but case_026's 11 / 12 21.0 / 14.8 -> 41.1 / 29.8, case_017's 21 5.4 -> 26.0 |
+| fragments stage solved at 1 mm (no coarse level) | 5.539 | case_026's 11 / 12 -> 9.4 / 4.5; but case_014's 11 / 12 2.2 / 2.8 -> 54.4 / 95.9, case_005's 21 / 22 -> 30.6 / 26.2; 13.7 s per case |
+
+Each fixes some swaps and makes others: where the image shows nothing at a contact, which fragment
+wins a piece depends on details that no one of these terms gets right for every case.
+
+**The bone's boundary.** With perfect separation 62 fragments are within 2 mm, 31 exactly at 2.24 mm
+(sqrt 5 voxels). The sacrum, the same reference bone deformed in every case, misses in the same places
+every time: the tip's faint spike (140-220 HU, under half bone) and 1-voxel crevices of the truth whose
+blurred walls fill them with 1000-1400 HU, which no rule of the CT alone can tell from bone.
+
 ## 2026-12-21, session 31: the valley between pressed cortices is dearer, and no longer hidden under the gradient's cap
 
 **Diagnosis (case_003: the sacrum took 9.0 k voxels of fragment 22, sacrum 28.5 mm, 22 15.5 mm).** The
@@ -1282,6 +1326,11 @@ def real_cases(draw: int = BENCH_SEED) -> list[dict]:
     return cases
 
 
+# What --methods can name: the segment() method and its options. The study's baseline cuts the fragments
+# apart from one seed each; the second variant gives it every click that CMF gets.
+METHODS = {"cmf": ("cmf", {}), "region-grow": ("region-grow", {}),
+           "region-grow-every-click": ("region-grow", {"one_seed": False})}
+
 # The real CTs' annotators count the partial-volume rim as bone; the simulator's labels and the CMF's
 # partial-volume rule hold the voxels at least half bone. This variant takes the rim back (rim_mm).
 ANNOTATION_OPTIONS = {"rim_mm": 3.0}
@@ -1422,7 +1471,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cases", type=int, default=30)
     parser.add_argument("--workers", type=int, default=1, help="processes generating missing cases")
-    parser.add_argument("--methods", default="cmf,region-grow")
+    parser.add_argument("--methods", default=",".join(METHODS), help=f"comma-separated, of {', '.join(METHODS)}")
     parser.add_argument("--no-real", action="store_true", help="skip the real fracture CTs")
     parser.add_argument("--only", default="", help="comma-separated simulated case numbers (of the first --cases)")
     parser.add_argument("--real-only", action="store_true", help="skip the simulated cases")
@@ -1437,6 +1486,8 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "segmentation.md"))
     args = parser.parse_args(argv)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    if set(methods) - set(METHODS):
+        parser.error(f"--methods {args.methods}: unknown {', '.join(sorted(set(methods) - set(METHODS)))}")
     folders = [] if args.real_only else simulated_cases(args.cases, args.workers)
     if args.only:
         chosen = {int(k) for k in args.only.split(",")}
@@ -1445,6 +1496,10 @@ def main(argv=None) -> int:
     for item in args.option:
         name, _, value = item.partition("=")
         cmf_options[name.strip()] = ast.literal_eval(value.strip())
+
+    def method_and_options(name):
+        method, options = METHODS[name]
+        return method, dict(options, **(cmf_options if method == "cmf" else {}))
     records = []
     load_before = os.getloadavg()
     started, cpu_started = time.perf_counter(), time.process_time()
@@ -1454,8 +1509,9 @@ def main(argv=None) -> int:
         seeds = io.read_seeds(folder / "seeds.mrk.json")
         for method in methods:
             save = Path(args.save) / f"{folder.name}_{method}.nii.gz" if args.save else None
-            record, labels = run_case(ct, truth, seeds, method, save, **(cmf_options if method == "cmf" else {}))
-            record.update(name=folder.name, real=False)
+            segment_method, options = method_and_options(method)
+            record, labels = run_case(ct, truth, seeds, segment_method, save, **options)
+            record.update(name=folder.name, real=False, method=method)
             case_records = [record]
             if args.corrective and method == "cmf":
                 clicks = corrective_clicks(truth, labels)
@@ -1476,7 +1532,7 @@ def main(argv=None) -> int:
     for draw in draws:
         for case in real_cases(draw):
             if draw == BENCH_SEED:
-                variants = [(m, m, cmf_options if m == "cmf" else {}) for m in methods]
+                variants = [(m, *method_and_options(m)) for m in methods]
                 if "cmf" in methods:
                     variants.append(("cmf, annotators' rim", "cmf", dict(cmf_options, **ANNOTATION_OPTIONS)))
             else:  # the robustness to where the user clicks: CMF only
