@@ -1599,8 +1599,9 @@ def region_grow_array(ct: np.ndarray, spacing, seeds_kji: dict, model: Intensity
             contested = np.isin(pieces, shared)
             competing = set().union(*(owners[piece] for piece in shared))
             # each label's seeds in the bone (a click in fatty marrow or soft tissue starts nothing)
-            in_bone = {k: v[bone[tuple(v.T)]][:1 if params.one_seed else None] for k, v in seeds_kji.items()
-                       if k in competing}
+            in_bone = {k: v[bone[tuple(v.T)]] for k, v in seeds_kji.items() if k in competing}
+            if params.one_seed:  # the study's protocol: the cut starts from each fragment's first click
+                in_bone = {k: v[:1] for k, v in in_bone.items()}
             cut, info = _graph_cut(ct, contested, in_bone, trabecular_hu, float(np.median(around)), spacing, params)
             cut = np.array([index[k] for k in [0] + [k for k in seeds_kji if k in competing]], np.uint8)[cut]
             fragments[contested] = cut[contested]

@@ -54,7 +54,7 @@ REAL_CT_DIR = REPO.parent / "shared" / "data" / "pelvic-fracture-ct"
 
 # Hand-written notes of past runs, newest first; the report carries them below its table.
 NOTES = """
-## 2026-12-22, session 32: the baseline given every click; five levers on the separation measured, none adopted
+## 2026-12-22, session 32: the baseline given every click; six levers on the separation measured, none adopted
 
 **The baseline under the same clicks.** The study's region-grow cuts the fragments apart from one seed
 each (Fornaro et al.), so on these cases it got the first click of each fragment and CMF all of them.
@@ -85,6 +85,7 @@ Measured on the 30 cases (140 fragments; mean Hausdorff 4.174 mm with the defaul
 | fine level: fragments compete 4 coarse voxels into bone instead of 2 (`fragment_band`) | 4.174 | case_016's 22 6.8 -> 6.1, case_025's 23 5.4 -> 6.0 |
 | fragments stage: s_w 30 HU/mm instead of 15 (texture half as dear) | 4.614 | case_005's 21 / 22 7.7 / 5.1 -> 2.8 / 2.8; but case_026's 11 / 12 21.0 / 14.8 -> 41.1 / 29.8, case_017's 21 5.4 -> 26.0 |
 | fragments stage solved at 1 mm (no coarse level) | 5.539 | case_026's 11 / 12 -> 9.4 / 4.5; but case_014's 11 / 12 2.2 / 2.8 -> 54.4 / 95.9, case_005's 21 / 22 -> 30.6 / 26.2; 13.7 s per case |
+| regulariser gamma 2 instead of 3 (both stages) | 4.193 | case_023's 21 / 22 4.4 / 4.1 -> 2.2 / 2.2, case_026's 11 21.0 -> 17.5; but case_016's 21 / 22 6.5 / 6.8 -> 17.1 / 20.1 |
 
 Each fixes some swaps and makes others: where the image shows nothing at a contact, which fragment
 wins a piece depends on details that no one of these terms gets right for every case.
