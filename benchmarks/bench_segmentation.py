@@ -1519,7 +1519,7 @@ def main(argv=None) -> int:
                 if clicks:
                     merged = {label: np.concatenate([points] + ([clicks[label]] if label in clicks else []))
                               for label, points in seeds.items()}
-                    corrected, _ = run_case(ct, truth, merged, method, None, **cmf_options)
+                    corrected, _ = run_case(ct, truth, merged, segment_method, None, **options)
                 else:  # nothing to correct: the same segmentation
                     corrected = dict(record)
                 corrected.update(name=folder.name, real=False, method="cmf, corrected",
