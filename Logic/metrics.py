@@ -117,14 +117,18 @@ def evaluate(reference, test, spacing=None, labels=None) -> dict:
             "success": success(dices)}
 
 
-def with_reference_labels(reference, test, spacing=None):
+def with_reference_labels(reference, test, spacing=None, groups=None):
     """``test``'s foreground (label > 0) carrying ``reference``'s labels: where ``reference`` has a
     fragment its label, elsewhere the label of the nearest reference fragment voxel (in mm). An image
     if both are images, else an array ([z, y, x], ``spacing`` (x, y, z) mm).
 
     This is ``test`` with every fragment separated perfectly and only its bone / background boundary
     its own: scored with :func:`evaluate`, it splits a segmentation's error into its boundary's and,
-    what the boundary does not explain, its separation's."""
+    what the boundary does not explain, its separation's.
+
+    ``groups(label) -> group`` (e.g. the bone of a PENGWIN fragment label): only the labels of the wrong
+    group are replaced; a test voxel whose label is of the same group as the reference's there keeps
+    it. That is ``test`` with the groups separated perfectly and the separation within each its own."""
     images = isinstance(reference, sitk.Image)
     reference_array, test_array, spacing = _arrays(reference, test, spacing)
     relabelled = np.zeros(test_array.shape, reference_array.dtype)
@@ -134,7 +138,13 @@ def with_reference_labels(reference, test, spacing=None):
         ref = reference_array[box]
         _, nearest = ndimage.distance_transform_edt(ref == 0, sampling=np.asarray(spacing, float)[::-1],
                                                     return_indices=True)
-        relabelled[box] = np.where(test_array[box] > 0, ref[tuple(nearest)], 0)
+        target, own = ref[tuple(nearest)], test_array[box]
+        if groups is not None:
+            codes = {}  # each group as a small integer
+            group = np.array([codes.setdefault(groups(v), len(codes)) if v else -1
+                              for v in range(int(max(own.max(), ref.max())) + 1)])
+            target = np.where(group[own] == group[target], own, target)
+        relabelled[box] = np.where(own > 0, target, 0)
     if not images:
         return relabelled
     image = sitk.GetImageFromArray(relabelled)

@@ -137,3 +137,18 @@ def test_reference_labels_keep_only_the_boundary_error():
     assert scores[11]["dice"] == pytest.approx(2 * 448 / (512 + 449))
     assert scores[12]["dice"] == pytest.approx(2 * 512 / (512 + 513))
     assert scores[11]["hausdorff_mm"] == pytest.approx(3.0)  # the missed face, one x voxel of 3 mm
+
+
+def test_reference_groups_keep_the_separation_within_each_group():
+    """Three fragments, 11 and 12 of one bone and 21 of another: 12 took part of 11, and 21 part of 12.
+    With the bones as groups, only the swap across bones is undone."""
+    reference = np.zeros((6, 6, 24), np.uint8)
+    reference[1:5, 1:5, 1:8], reference[1:5, 1:5, 8:16], reference[1:5, 1:5, 16:23] = 11, 12, 21
+    test = reference.copy()
+    test[1:5, 1:5, 6:8] = 12       # within the bone
+    test[1:5, 1:5, 14:16] = 21     # across bones
+    by_bone = metrics.with_reference_labels(reference, test, groups=lambda label: label // 10)
+    expected = reference.copy()
+    expected[1:5, 1:5, 6:8] = 12
+    np.testing.assert_array_equal(by_bone, expected)
+    np.testing.assert_array_equal(metrics.with_reference_labels(reference, test), reference)

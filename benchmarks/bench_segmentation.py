@@ -23,8 +23,10 @@ fragment of a fractured bone holding 30% of it or more, at least 4 mm deep and s
 contact clicks along where it touches another fragment.
 
 Cases are segmented one at a time (SimpleITK's filters use every core, numpy one); the table reports
-Dice, Hausdorff distance and HD95 per fragment (mean +- SD over fragments), the success rate (cases with
-every fragment Dice > 0.70), and seconds per case (wall clock and this process's CPU time). Methods:
+Dice, Hausdorff distance and HD95 per fragment (mean +- SD over fragments), the same with the bones
+separated perfectly and with every fragment separated perfectly (``metrics.with_reference_labels``: the
+shares of the swaps between bones and of the boundary), the success rate (cases with every fragment
+Dice > 0.70), and seconds per case (wall clock and this process's CPU time). Methods:
 ``cmf``; ``region-grow``, the study's baseline, whose graph cut starts from each fragment's first click
 as in Fornaro et al.; ``region-grow-every-click``, the same baseline given every click that CMF gets.
 """
@@ -43,6 +45,7 @@ import numpy as np
 import SimpleITK as sitk
 
 from fracture_reduction.logic import io, metrics
+from fracture_reduction.logic.simulation.anatomy import bone_of_fragment
 from fracture_reduction.logic.simulation.atlas import builtin_atlas, cache_dir, load_atlas
 from fracture_reduction.logic.simulation.fracture import CATEGORIES, place_seeds
 from machine import describe
@@ -54,6 +57,64 @@ REAL_CT_DIR = REPO.parent / "shared" / "data" / "pelvic-fracture-ct"
 
 # Hand-written notes of past runs, newest first; the report carries them below its table.
 NOTES = """
+## 2026-12-25, session 33: a new machine draws 2 of the 30 cases differently; the swaps split by bone; four levers on D2 measured, none adopted
+
+**This machine** (2 cores, AMD EPYC, numba compiles for znver5; session 32's compiled for znver3) built
+the atlas and the 30 cases afresh. Run on the same code, the table at the top (this session's run)
+gives Hausdorff 4.350 mm against session 32's 4.174. The difference is in the cases, not in the
+segmentation:
+- 2 of the 30 cases are drawn differently here. case_002's four fragments and case_026's 21 and 22
+  have other volumes (the records' `voxels_reference`: case_002's 12 holds 34.8 k voxels against 17.3 k,
+  case_026's 22 23.3 k against 34.4 k), so a dissection or dislocation draw went another way. The
+  simulator's rejection loops repeat a draw when a test fails (a speck, a collision), so one borderline
+  test that the CPU's rounding flips changes every draw after it.
+- In the other 28 cases every fragment's segmentation has the same voxel count as session 32's, and the
+  same Dice and Hausdorff distance.
+- case_002's new draw has a swap within the right innominate (21 / 22 16.7 / 18.9 mm): 21 takes a
+  3.0 k voxel piece of 22's thin ramus, which one of 22's clicks touches (1 voxel) and one of 21's
+  nearly does (2.2 voxels).
+- The real CTs give every fragment the same Dice under the four click draws as in session 32.
+
+So figures from two machines compare only on the cases whose truth matches (compare
+`voxels_reference` in the two runs' JSON).
+
+**The swaps split by bone** (new row). Each segmented voxel whose bone (PENGWIN decade) differs from
+that of the nearest true fragment takes that fragment's label, and the rest of the separation stays the
+segmentation's (`metrics.with_reference_labels(..., groups=bone_of_fragment)`). On the 140 fragments:
+
+| | Hausdorff mean, mm | fragments within 2 mm (of 140) |
+|---|---|---|
+| as segmented | 4.350 | 26 |
+| the bones separated perfectly | 3.807 | 29 |
+| every fragment separated perfectly (the boundary alone) | 2.433 | 64 |
+
+So the swaps between bones (sacroiliac joints, symphysis) cost 0.54 mm of the mean, and 14 fragments
+lose more than 0.3 mm to them. The swaps between the fragments of one bone cost 1.38 mm, and 47
+fragments lose more than 0.3 mm to them. A prior on where each bone lies (the adaptive template, named
+in sessions 14 and 32) could remove at most the first share: 3.81 mm would be left.
+
+**Measured and not adopted: D2 made more telling in the fragments stage.** Near a contact clicked on both
+sides, D2 has saturated for both fragments and the regulariser places the cut (session 32). Four ways
+of making the fragments' D2 differ more there, each a full run on the 30 cases (4.350 mm with the
+defaults, this machine):
+
+| lever | Hausdorff mean, mm | what moved |
+|---|---|---|
+| fine level: the coarse D2 interpolated trilinearly per fine voxel instead of constant over each 2 mm block (both stages) | 4.792 | case_026's 11 / 12 17.7 / 13.9 -> 43.6 / 33.3; case_005's 21 7.7 -> 11.6, case_015's 12 3.2 -> 6.8, case_023's 22 4.1 -> 8.3 |
+| fragments stage: L = 50 mm instead of 20 (D2 saturates later) | 4.850 | case_026's 11 / 12 -> 41.1 / 30.6; case_016's 21 / 22 6.5 / 6.8 -> 19.6 / 20.5; case_023's 21 / 22 4.4 / 4.1 -> 3.6 / 3.0 |
+| fragments stage: D2 from a fast marching at 1 mm (`fine_geodesic`, with the valley term) | 5.750 (10.4 s per case) | case_026's 11 / 12 -> 42.6 / 32.4; case_014's 11 / 12 2.2 / 2.8 -> 28.0 / 49.8; case_017's 21 5.4 -> 25.2 |
+| fragments stage: the bones stage's wide window (top at the trabecular mean + 2 SD, each click's front released 3 mm) instead of the flat one | 9.691 | case_026's 11 / 12 -> 61.4 / 125.0, case_010's 21 / 22 5.2 / 6.7 -> 91.6 / 100.6, case_004's 11 / 12 5.1 / 6.7 -> 92.7 / 65.5, case_022's 21 / 22 2.2 / 2.2 -> 65.4 / 63.8; case_005's 21 7.7 -> 2.2 |
+
+The first three break case_026 the same way, as did s_w 30 in session 32 (41.1 / 29.8). There 12
+takes a 5.7 k voxel tip of 11. At the clicks the contact is a dense ridge (822 HU in 12's last voxel, 787 in 11's
+first, against 360-375 and 675-360 HU behind them), with 12's click 1 voxel above it and 11's 1 voxel
+below. That each of these three takes more of 11 suggests that, where the clicks sit right at a
+contact, the arrival times mislead more than they help. There the
+saturated D2, which leaves the cut to the regulariser, is the better of the two. The wide window
+(without the release it falls back to the flat one, as every bone has a click above its top) loses
+whole fragments to their neighbours, as session 7 found before it chose the flat window. The dev
+options of these runs are not in the code.
+
 ## 2026-12-22, session 32: the baseline given every click; six levers on the separation measured, none adopted
 
 **The baseline under the same clicks.** The study's region-grow cuts the fragments apart from one seed
@@ -1357,11 +1418,13 @@ def run_case(ct: sitk.Image, truth: sitk.Image, seeds: dict, method: str, save=N
         Path(save).parent.mkdir(parents=True, exist_ok=True)
         io.write_image(save, labels, overwrite=True)
     scores = metrics.evaluate(truth, labels)
-    # the same bone with every fragment separated perfectly: the share of the error that is the boundary's
-    boundary = metrics.evaluate(truth, metrics.with_reference_labels(truth, labels))["fragments"]
-    for label, fragment in scores["fragments"].items():
-        fragment["boundary_dice"] = boundary[label]["dice"]
-        fragment["boundary_hausdorff_mm"] = boundary[label]["hausdorff_mm"]
+    # the same labels with the bones separated perfectly, and the same bone with every fragment separated
+    # perfectly: the shares of the error that are the swaps between bones and the boundary's
+    for prefix, groups in (("bones", bone_of_fragment), ("boundary", None)):
+        separated = metrics.evaluate(truth, metrics.with_reference_labels(truth, labels, groups=groups))
+        for label, fragment in scores["fragments"].items():
+            fragment[f"{prefix}_dice"] = separated["fragments"][label]["dice"]
+            fragment[f"{prefix}_hausdorff_mm"] = separated["fragments"][label]["hausdorff_mm"]
     return {"method": method, "wall_s": wall, "cpu_s": cpu, "stages": stages, "error": error, "warnings": warnings,
             "fragments": scores["fragments"], "success": scores["success"] and error is None}, labels
 
@@ -1415,15 +1478,19 @@ def table(records: list[dict], methods: list[str]) -> str:
     row("Hausdorff, simulated (mm)", "2.7 +- 1.7", "4.1 +- 2.0", "<= 2.0",
         lambda m: _mean_sd(fragments(m, False, "hausdorff_mm")))
     row("HD95, simulated (mm)", "", "", "", lambda m: _mean_sd(fragments(m, False, "hd95_mm")))
-    def boundary(m):
-        if any("boundary_hausdorff_mm" not in f for r in pick(m, False) for f in r["fragments"].values()):
-            return "-"  # records from before session 30 lack it
-        hds = fragments(m, False, "boundary_hausdorff_mm")
-        if not hds:
-            return "-"
-        return f"{np.mean(fragments(m, False, 'boundary_dice')):.3f}; {_mean_sd(hds)}; {np.median(hds):.2f}"
+    def separated(prefix):
+        def cell(m):
+            if any(f"{prefix}_hausdorff_mm" not in f for r in pick(m, False) for f in r["fragments"].values()):
+                return "-"  # records from before sessions 30 (boundary) and 33 (bones) lack it
+            hds = fragments(m, False, f"{prefix}_hausdorff_mm")
+            if not hds:
+                return "-"
+            return f"{np.mean(fragments(m, False, f'{prefix}_dice')):.3f}; {_mean_sd(hds)}; {np.median(hds):.2f}"
+        return cell
+    row("... the same labels with the bones separated perfectly (the share of the swaps between bones): "
+        "Dice; Hausdorff; its median (mm)", "", "", "", separated("bones"))
     row("... the same bone with every fragment separated perfectly (the boundary's share): Dice; Hausdorff; "
-        "its median (mm)", "", "", "", boundary)
+        "its median (mm)", "", "", "", separated("boundary"))
     row("success rate (every fragment Dice > 0.70)", "96%", "91%", ">= 99%",
         lambda m: f"{100 * np.mean([r['success'] for r in pick(m, False)]):.0f}%" if pick(m, False) else "-")
     row("Dice per fragment, real fracture CTs (mean; min)", "0.87-0.95 (clinical)", "", ">= 0.93",
