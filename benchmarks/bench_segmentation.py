@@ -106,11 +106,11 @@ defaults, this machine):
 | fragments stage: the bones stage's wide window (top at the trabecular mean + 2 SD, each click's front released 3 mm) instead of the flat one | 9.691 | case_026's 11 / 12 -> 61.4 / 125.0, case_010's 21 / 22 5.2 / 6.7 -> 91.6 / 100.6, case_004's 11 / 12 5.1 / 6.7 -> 92.7 / 65.5, case_022's 21 / 22 2.2 / 2.2 -> 65.4 / 63.8; case_005's 21 7.7 -> 2.2 |
 
 The first three break case_026 the same way, as did s_w 30 in session 32 (41.1 / 29.8). There 12
-takes a 5.7 k voxel tip of 11. At the clicks the contact is a dense ridge (822 HU in 12's last voxel, 787 in 11's
-first, against 360-375 and 675-360 HU behind them), with 12's click 1 voxel above it and 11's 1 voxel
-below. That each of these three takes more of 11 suggests that, where the clicks sit right at a
-contact, the arrival times mislead more than they help. There the
-saturated D2, which leaves the cut to the regulariser, is the better of the two. The wide window
+takes a 5.7 k voxel tip of 11. At the clicks the contact is a dense ridge (822 HU in 12's last voxel,
+787 in 11's first, against 360-375 and 675-360 HU behind them), with 12's click 1 voxel above it and
+11's 1 voxel below. That each of these three takes more of 11 suggests that, where the clicks sit
+right at a contact, the arrival times mislead more than they help. There the saturated D2, which
+leaves the cut to the regulariser, is the better of the two. The wide window
 (without the release it falls back to the flat one, as every bone has a click above its top) loses
 whole fragments to their neighbours, as session 7 found before it chose the flat window. The dev
 options of these runs are not in the code.
